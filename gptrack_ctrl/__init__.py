@@ -1,0 +1,1 @@
+"""gptrack_ctrl: reference tracking with preview, classical LQ beside the GP self-tuning regulator."""

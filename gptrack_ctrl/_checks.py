@@ -1,0 +1,90 @@
+"""Argument checks shared by the public functions (errors name the argument and the expected shape)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+Shape = Sequence[int | None]
+
+
+def as_array(name: str, value: object, shape: Shape | None = None, *, finite: bool = True) -> np.ndarray:
+    """Return ``value`` as a float64 array, checking its shape and that it is finite.
+
+    Parameters
+    ----------
+    name : str
+        Argument name used in error messages.
+    value : array_like
+        The value to convert.
+    shape : sequence of int or None, optional
+        Expected shape; ``None`` entries match any length.
+    finite : bool, default True
+        Reject NaN and inf entries.
+
+    Raises
+    ------
+    TypeError
+        If ``value`` cannot be converted to a float array.
+    ValueError
+        If the shape does not match or the array holds NaN/inf.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be a real array, got {type(value).__name__}") from exc
+    if shape is not None:
+        expected = tuple(shape)
+        ok = arr.ndim == len(expected) and all(e is None or e == s for e, s in zip(expected, arr.shape))
+        if not ok:
+            pretty = "[" + ", ".join("*" if e is None else str(e) for e in expected) + "]"
+            raise ValueError(f"{name} must have shape {pretty}, got {list(arr.shape)}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
+    """Return a 1-D float64 array of length ``size`` (a scalar is accepted when ``size == 1``)."""
+    arr = np.asarray(value, dtype=float) if np.isscalar(value) else value
+    if np.ndim(arr) == 0 and size in (None, 1):
+        arr = np.reshape(arr, (1,))
+    return as_array(name, arr, (size,))
+
+
+def as_square(name: str, value: object, size: int | None = None) -> np.ndarray:
+    """Return a square float64 matrix of side ``size``."""
+    arr = as_array(name, np.atleast_2d(np.asarray(value, dtype=float)) if np.ndim(value) < 2 else value)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1] or (size is not None and arr.shape[0] != size):
+        side = "q" if size is None else str(size)
+        raise ValueError(f"{name} must be a square matrix of shape [{side}, {side}], got {list(arr.shape)}")
+    return arr
+
+
+def as_psd(name: str, value: object, size: int | None = None, tol: float = 1e-9) -> np.ndarray:
+    """Return a symmetric positive semi-definite matrix of side ``size``."""
+    arr = as_square(name, value, size)
+    if not np.allclose(arr, arr.T, atol=1e-10 * max(1.0, float(np.abs(arr).max(initial=0.0)))):
+        raise ValueError(f"{name} must be symmetric")
+    arr = 0.5 * (arr + arr.T)
+    if arr.size and np.linalg.eigvalsh(arr).min() < -tol * max(1.0, float(np.abs(arr).max())):
+        raise ValueError(f"{name} must be positive semi-definite")
+    return arr
+
+
+def positive_int(name: str, value: object, minimum: int = 1) -> int:
+    """Return ``value`` as an int no smaller than ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def check_rng(name: str, rng: object) -> np.random.Generator:
+    """Require a ``numpy.random.Generator`` (randomness only through explicit generators)."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"{name} must be a numpy.random.Generator (np.random.default_rng(seed)), "
+                        f"got {type(rng).__name__}")
+    return rng

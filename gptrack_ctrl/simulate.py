@@ -1,0 +1,265 @@
+"""Closed-loop rollouts on the true nonlinear plant and the evaluation of any controller.
+
+A controller is anything with ``ctrl(x [n], preview [Hr, p]) -> u [m]`` and an ``Hr`` attribute:
+:class:`~gptrack_ctrl.lq.LQTracker`, :class:`~gptrack_ctrl.regulator.LearnedTracker`, or
+:class:`ZeroController` (the "do nothing" baseline).
+
+The stage cost is a function of ``[x; r_k]`` (state and current reference sample). The default is the
+saturating tracking cost of DESIGN §4 with ``sigma_c = 0.25``:
+``c = 1 - exp(-(c_tip @ (x - S r_k))^2 / (2 sigma_c^2))``, the quantity the learned controller optimises.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ._checks import as_array, as_vector, check_rng, positive_int
+from .costs import tracking_cost
+from .plants import Plant
+from .reference import LinearReference, cart_position_map
+
+StageCost = Callable[[np.ndarray], float]
+
+
+class Controller(Protocol):
+    """What :func:`simulate` needs of a controller."""
+
+    Hr: int
+
+    def __call__(self, x: np.ndarray, preview: np.ndarray) -> np.ndarray: ...
+
+
+class ZeroController:
+    """Applies ``u = 0`` whatever it sees: the "doing nothing" baseline.
+
+    Parameters
+    ----------
+    m : int
+        Input dimension.
+    Hr : int
+        Preview length it pretends to use.
+    """
+
+    def __init__(self, m: int = 1, Hr: int = 1) -> None:
+        self.m, self.Hr = positive_int("m", m), positive_int("Hr", Hr)
+
+    def __call__(self, x: np.ndarray, preview: np.ndarray) -> np.ndarray:
+        return np.zeros(self.m)
+
+    def __repr__(self) -> str:
+        return f"ZeroController(m={self.m}, Hr={self.Hr})"
+
+
+@dataclass
+class Trajectory:
+    """One closed-loop rollout.
+
+    Attributes
+    ----------
+    x : ndarray [T+1, n]
+        True states ``x_0 .. x_T``.
+    u : ndarray [T, m]
+        Applied (clipped) inputs.
+    r : ndarray [T, p]
+        Current reference samples ``r_0 .. r_{T-1}``.
+    cost : ndarray [T]
+        Stage cost ``c([x_k; r_k])``, ``k = 0 .. T-1``.
+    dt : float
+        Sample period.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    r: np.ndarray
+    cost: np.ndarray
+    dt: float
+
+    @property
+    def T(self) -> int:
+        """Number of steps."""
+        return len(self.u)
+
+    @property
+    def average_cost(self) -> float:
+        """Average stage cost over the rollout."""
+        return float(np.mean(self.cost))
+
+    @property
+    def time(self) -> np.ndarray:
+        """Sample times ``[T+1]`` in s."""
+        return self.dt * np.arange(self.T + 1)
+
+
+def default_cost(plant: Plant, S: np.ndarray, sigma_c: float = 0.25) -> StageCost:
+    """Saturating tip-tracking stage cost on ``[x; r_k]`` (DESIGN §4), ``W = Q_tr / sigma_c^2``."""
+    c = plant.tracking_output
+    return tracking_cost(np.outer(c, c), S, sigma_c=sigma_c)
+
+
+def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: object,
+             rng: np.random.Generator | None = None, *, cost: StageCost | None = None,
+             S: object = None, measurement_std: float | None = None) -> Trajectory:
+    """Run ``ctrl`` in closed loop on the true nonlinear plant.
+
+    At step ``k`` the controller sees the (noisy, when ``rng`` is given) state and the preview
+    ``reference_samples[k : k + Hr]``; its output is clipped to ``±plant.u_max`` and applied for one sample
+    period.
+
+    Parameters
+    ----------
+    plant : Plant
+    ctrl : Controller
+        ``ctrl(x [n], preview [Hr, p]) -> u [m]`` with an ``Hr`` attribute.
+    reference_samples : array_like [T + Hr - 1, p]
+        Reference trajectory; ``T`` is inferred from its length.
+    x0 : array_like [n]
+        Initial true state.
+    rng : numpy.random.Generator, optional
+        Source of process noise (``plant.noise_std``) and measurement noise (``measurement_std``). Noise-free
+        when omitted.
+    cost : callable, optional
+        Stage cost of ``[x; r_k]``; default :func:`default_cost` with ``S``.
+    S : array_like [n, p], optional
+        Reference-to-state map used by the default cost; ``S = e_1`` (cart position) when omitted.
+    measurement_std : float, optional
+        Measurement noise std per state; ``plant.noise_std`` when omitted.
+
+    Returns
+    -------
+    Trajectory
+    """
+    Hr = positive_int("ctrl.Hr", getattr(ctrl, "Hr", 1))
+    ref = np.asarray(reference_samples, dtype=float)
+    ref = as_array("reference_samples", ref[:, None] if ref.ndim == 1 else ref, (None, None))
+    T = ref.shape[0] - Hr + 1
+    if T < 1:
+        raise ValueError(f"reference_samples must have at least Hr = {Hr} rows (shape [T + Hr - 1, p]), "
+                         f"got {ref.shape[0]}")
+    x = as_vector("x0", x0, plant.n)
+    if rng is not None:
+        check_rng("rng", rng)
+    sigma_m = plant.noise_std if measurement_std is None else float(measurement_std)
+    if cost is None:
+        cost = default_cost(plant, cart_position_map(plant.n, ref.shape[1]) if S is None
+                            else as_array("S", S, (plant.n, ref.shape[1])))
+    X, U, C = np.empty((T + 1, plant.n)), np.empty((T, plant.m)), np.empty(T)
+    X[0] = x
+    for k in range(T):
+        x_meas = X[k] if rng is None else X[k] + sigma_m * rng.standard_normal(plant.n)
+        u = np.clip(np.asarray(ctrl(x_meas, ref[k:k + Hr]), dtype=float).reshape(plant.m),
+                    -plant.u_max, plant.u_max)
+        if not np.all(np.isfinite(u)):
+            raise FloatingPointError(f"controller returned a non-finite input {u} at step {k}")
+        U[k] = u
+        C[k] = float(cost(np.concatenate([X[k], ref[k]])))
+        X[k + 1] = plant.step(X[k], u, rng)
+    return Trajectory(X, U, ref[:T].copy(), C, plant.dt)
+
+
+@dataclass
+class EvaluationTable:
+    """Average stage cost of several controllers on the same references, initial states and noise.
+
+    Attributes
+    ----------
+    names : list of str
+    costs : ndarray [n_controllers, n_trajectories]
+        Average stage cost of each rollout.
+    T : int
+        Rollout length in steps.
+    """
+
+    names: list[str]
+    costs: np.ndarray
+    T: int
+    trajectories: dict[str, list[Trajectory]] = field(default_factory=dict, repr=False)
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Mean average stage cost per controller."""
+        return self.costs.mean(axis=1)
+
+    @property
+    def stderr(self) -> np.ndarray:
+        """Standard error of that mean per controller."""
+        n = self.costs.shape[1]
+        return self.costs.std(axis=1, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(len(self.names))
+
+    def __getitem__(self, name: str) -> float:
+        return float(self.mean[self.names.index(name)])
+
+    def to_markdown(self) -> str:
+        """The table as Markdown: controller, mean average stage cost, standard error."""
+        rows = ["| controller | average stage cost | std. error |", "|---|---|---|"]
+        rows += [f"| {n} | {m:.4f} | {s:.4f} |" for n, m, s in zip(self.names, self.mean, self.stderr)]
+        return "\n".join(rows)
+
+    def __str__(self) -> str:
+        return self.to_markdown()
+
+
+def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant: Plant,
+             reference: LinearReference, n_trajectories: int, T: int, rng: np.random.Generator,
+             cost: StageCost | None = None, *, x0_std: float = 0.1, keep_trajectories: bool = False,
+             progress: bool = False) -> EvaluationTable:
+    """Evaluate controllers on the same sampled references, initial states and noise.
+
+    Parameters
+    ----------
+    controllers : mapping name -> controller, or sequence of controllers (named by ``repr``)
+    plant : Plant
+    reference : LinearReference
+    n_trajectories : int
+        Number of sampled references (DESIGN §5: 20).
+    T : int
+        Rollout length in steps (30 s on the cart-pole: ``round(30 / plant.dt)``).
+    rng : numpy.random.Generator
+        Draws a reference seed, an initial state ``x0 ~ N(0, x0_std^2 I)`` and a noise seed per rollout;
+        every controller replays the same noise, and the references do not depend on the controllers' Hr.
+    cost : callable, optional
+        Stage cost of ``[x; r_k]``; default :func:`default_cost` with ``reference.S``.
+    keep_trajectories : bool
+        Keep every rollout in ``table.trajectories``.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    EvaluationTable
+    """
+    if isinstance(controllers, Mapping):
+        named = dict(controllers)
+    else:
+        named = {repr(c): c for c in controllers}
+    if not named:
+        raise ValueError("controllers must name at least one controller")
+    n_trajectories, T = positive_int("n_trajectories", n_trajectories), positive_int("T", T)
+    rng = check_rng("rng", rng)
+    if reference.n != plant.n:
+        raise ValueError(f"reference.S maps to {reference.n} states but the plant has n = {plant.n}")
+    cost = default_cost(plant, reference.S) if cost is None else cost
+    Hr_max = max(positive_int(f"{name}.Hr", getattr(c, "Hr", 1)) for name, c in named.items())
+    costs = np.empty((len(named), n_trajectories))
+    kept: dict[str, list[Trajectory]] = {name: [] for name in named}
+    for i in tqdm(range(n_trajectories), desc="evaluate", disable=not progress, leave=False):
+        ref_seed, seed = (int(s) for s in rng.integers(2**63 - 1, size=2))
+        r = reference.sample(T + Hr_max - 1, np.random.default_rng(ref_seed))  # prefix-stable in length
+        x0 = x0_std * rng.standard_normal(plant.n)
+        for j, (name, c) in enumerate(named.items()):
+            traj = simulate(plant, c, r[: T + c.Hr - 1], x0, np.random.default_rng(seed), cost=cost)
+            costs[j, i] = traj.average_cost
+            if keep_trajectories:
+                kept[name].append(traj)
+    return EvaluationTable(list(named), costs, T, kept if keep_trajectories else {})
+
+
+def tracking_error(traj: Trajectory, plant: Plant, S: Any = None) -> np.ndarray:
+    """Tip-minus-reference-point x-distance ``c_tip @ x_k - c_tip @ S r_k`` [T] of a rollout."""
+    S = cart_position_map(plant.n, traj.r.shape[1]) if S is None else np.asarray(S, dtype=float)
+    c = plant.tracking_output
+    return traj.x[:-1] @ c - traj.r @ (S.T @ c)

@@ -1,0 +1,112 @@
+"""Reference models: stationary statistics, preview augmentation, Kalman predict of the preview state."""
+
+import numpy as np
+import pytest
+from filterpy.kalman import predict as filterpy_predict
+
+from gptrack_ctrl.reference import LinearReference, cart_position_map
+
+
+def first_order(n=4):
+    return LinearReference.first_order(0.98, 0.6, cart_position_map(n))
+
+
+def test_first_order_sample_std_matches_stationary_std():
+    ref = first_order()
+    rng = np.random.default_rng(0)
+    samples = np.concatenate([ref.sample(400, rng)[::50, 0] for _ in range(400)])  # ~independent draws
+    assert ref.stationary_cov()[0, 0] == pytest.approx(0.36)
+    assert np.std(samples) == pytest.approx(0.6, rel=0.05)
+    long = ref.sample(200_000, rng)[:, 0]
+    assert np.std(long) == pytest.approx(0.6, rel=0.05)
+    lag1 = np.corrcoef(long[:-1], long[1:])[0, 1]
+    assert lag1 == pytest.approx(0.98, abs=0.005)
+
+
+@pytest.mark.parametrize("Hr", [1, 2, 5])
+def test_augment_shapes_and_shift_structure(Hr):
+    ref = LinearReference.sinusoid(0.8, 0.05, 0.6, cart_position_map(6, 2))
+    A_r, B_r, C_r = ref.augment(Hr)
+    p = 2
+    assert A_r.shape == (p * Hr, p * Hr) and B_r.shape == (p * Hr, 1) and C_r.shape == (6, p * Hr)
+    r = ref.sample(Hr + 1, np.random.default_rng(3))
+    x_r = r[:Hr].ravel()
+    np.testing.assert_allclose(A_r @ x_r, r[1:Hr + 1].ravel(), atol=1e-12)  # shift + filter on the last block
+    np.testing.assert_allclose(C_r @ x_r, ref.S @ r[0])
+    assert np.all(B_r[: p * (Hr - 1)] == 0)
+
+
+def test_augment_noise_enters_last_block_only():
+    ref = first_order()
+    A_r, B_r, C_r = ref.augment(4)
+    np.testing.assert_allclose(B_r.ravel(), [0, 0, 0, 0.6 * np.sqrt(1 - 0.98**2)])
+    np.testing.assert_allclose(A_r[:3, 1:], np.eye(3))
+    assert A_r[3, 3] == 0.98 and np.count_nonzero(A_r) == 4
+
+
+def test_preview_moments_match_samples():
+    ref = first_order()
+    rng = np.random.default_rng(4)
+    draws = np.array([ref.sample(5, rng).ravel() for _ in range(40_000)])
+    mean, cov = ref.preview_moments(5)
+    np.testing.assert_allclose(draws.mean(0), mean, atol=0.02)
+    np.testing.assert_allclose(np.cov(draws.T), cov, atol=0.02)
+
+
+def test_kalman_predict_of_preview_against_monte_carlo_and_filterpy():
+    ref = first_order()
+    Hr = 3
+    A_r, B_r, _ = ref.augment(Hr)
+    rng = np.random.default_rng(5)
+    mean = np.array([0.3, -0.1, 0.2])
+    L = rng.standard_normal((3, 3)) * 0.3
+    cov = L @ L.T + 0.01 * np.eye(3)
+    m1, P1, cross = ref.predict(mean, cov, Hr)
+    xs = rng.multivariate_normal(mean, cov, 200_000)
+    ys = xs @ A_r.T + rng.standard_normal((len(xs), 1)) @ B_r.T
+    np.testing.assert_allclose(ys.mean(0), m1, atol=5e-3)
+    np.testing.assert_allclose(np.cov(ys.T), P1, atol=5e-3)
+    np.testing.assert_allclose(((xs - mean).T @ (ys - ys.mean(0))) / len(xs), cross, atol=5e-3)
+    fm, fP = filterpy_predict(mean, cov, A_r, B_r @ B_r.T)
+    np.testing.assert_allclose(m1, fm, atol=1e-14)
+    np.testing.assert_allclose(P1, fP, atol=1e-14)
+
+
+def test_sinusoid_is_a_sinusoid_with_stationary_cov0():
+    omega, dt = 0.8, 0.05
+    ref = LinearReference.sinusoid(omega, dt, 0.6, cart_position_map(6, 2))
+    assert ref.marginally_stable and ref.stationary_cov() is None
+    r = ref.sample(400, np.random.default_rng(6))
+    t = dt * np.arange(400)
+    amp = np.hypot(r[0, 0], r[0, 1] / omega)
+    phase = np.arctan2(r[0, 0], r[0, 1] / omega)
+    np.testing.assert_allclose(r[:, 0], amp * np.sin(omega * t + phase), atol=1e-10)
+    np.testing.assert_allclose(r[:, 1], amp * omega * np.cos(omega * t + phase), atol=1e-10)
+    np.testing.assert_allclose(ref.A_f @ ref.cov0 @ ref.A_f.T, ref.cov0, atol=1e-12)
+
+
+def test_same_seed_same_samples():
+    ref = first_order()
+    np.testing.assert_array_equal(ref.sample(50, np.random.default_rng(9)), ref.sample(50, np.random.default_rng(9)))
+
+
+def test_bad_inputs_raise():
+    S = cart_position_map(4)
+    with pytest.raises(ValueError, match="Hr must be >= 1"):
+        first_order().augment(0)
+    with pytest.raises(TypeError, match="Hr must be an int"):
+        first_order().augment(2.5)
+    with pytest.raises(ValueError, match=r"\|a\| < 1"):
+        LinearReference.first_order(1.0, 0.6, S)
+    with pytest.raises(ValueError, match="std must be positive"):
+        LinearReference.first_order(0.9, -1.0, S)
+    with pytest.raises(ValueError, match="pass cov0"):
+        LinearReference([[1.0]], [[0.0]], S)
+    with pytest.raises(ValueError, match="A_f must be a square"):
+        LinearReference(np.ones((2, 3)), np.ones((2, 1)), np.ones((4, 2)))
+    with pytest.raises(ValueError, match=r"S must have shape \[\*, 2\]"):
+        LinearReference(0.5 * np.eye(2), np.ones((2, 1)), np.ones((4, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        LinearReference([[np.nan]], [[1.0]], S)
+    with pytest.raises(TypeError, match="Generator"):
+        first_order().sample(10, rng=1)

@@ -1,0 +1,94 @@
+"""Closed-loop simulation and evaluation."""
+
+import numpy as np
+import pytest
+
+from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.reference import LinearReference, cart_position_map
+from gptrack_ctrl.simulate import ZeroController, evaluate, simulate, tracking_error
+
+
+class PreviewEcho:
+    """Applies a fixed function of the state and preview, to check what the controller is shown."""
+
+    def __init__(self, Hr):
+        self.Hr = Hr
+        self.seen = []
+
+    def __call__(self, x, preview):
+        self.seen.append(np.array(preview))
+        return np.array([100.0 * preview[-1, 0]])  # large: exercises clipping
+
+
+@pytest.fixture
+def setup():
+    plant = CartPole()
+    ref = LinearReference.first_order(0.98, 0.6, cart_position_map(4))
+    return plant, ref
+
+
+def test_zero_controller_equals_repeated_step(setup):
+    plant, ref = setup
+    r = ref.sample(30, np.random.default_rng(0))
+    x0 = np.array([0.0, 0.1, 0.02, 0.0])
+    traj = simulate(plant, ZeroController(), r, x0)
+    x = x0
+    for k in range(30):
+        np.testing.assert_array_equal(traj.x[k], x)
+        x = plant.step(x, [0.0])
+    np.testing.assert_array_equal(traj.x[30], x)
+    assert traj.T == 30 and traj.u.shape == (30, 1) and np.all(traj.u == 0)
+
+
+def test_zero_controller_with_noise_equals_noisy_steps(setup):
+    plant, ref = setup
+    r = ref.sample(10, np.random.default_rng(0))
+    traj = simulate(plant, ZeroController(), r, np.zeros(4), np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    x = np.zeros(4)
+    for _ in range(10):
+        rng.standard_normal(4)  # the measurement the controller saw
+        x = plant.step(x, [0.0], rng)
+    np.testing.assert_allclose(traj.x[-1], x)
+
+
+def test_preview_window_clipping_and_cost(setup):
+    plant, ref = setup
+    Hr = 3
+    r = ref.sample(20 + Hr - 1, np.random.default_rng(1))
+    ctrl = PreviewEcho(Hr)
+    traj = simulate(plant, ctrl, r, np.zeros(4))
+    assert traj.T == 20 and traj.r.shape == (20, 1)
+    for k, seen in enumerate(ctrl.seen):
+        np.testing.assert_array_equal(seen, r[k:k + Hr])
+    assert np.all(np.abs(traj.u) <= plant.u_max) and np.any(np.abs(traj.u) == plant.u_max)
+    err = tracking_error(traj, plant)
+    np.testing.assert_allclose(traj.cost, 1 - np.exp(-0.5 * err**2 / 0.25**2), atol=1e-12)
+    assert traj.average_cost == pytest.approx(traj.cost.mean())
+
+
+def test_evaluate_same_conditions_for_every_controller(setup):
+    plant, ref = setup
+    table = evaluate({"a": ZeroController(), "b": ZeroController(Hr=4)}, plant, ref, 3, 15,
+                     np.random.default_rng(2), keep_trajectories=True)
+    np.testing.assert_allclose(table.costs[0], table.costs[1])  # same references, x0 and noise
+    assert table.costs.shape == (2, 3) and table.T == 15
+    np.testing.assert_array_equal(table.trajectories["a"][0].x, table.trajectories["b"][0].x)
+    md = table.to_markdown()
+    assert md.splitlines()[0].startswith("| controller") and "| a |" in md
+    again = evaluate({"a": ZeroController()}, plant, ref, 3, 15, np.random.default_rng(2))
+    np.testing.assert_array_equal(again.costs[0], table.costs[0])
+
+
+def test_bad_inputs_raise(setup):
+    plant, ref = setup
+    with pytest.raises(ValueError, match="at least Hr = 3"):
+        simulate(plant, ZeroController(Hr=3), np.zeros((2, 1)), np.zeros(4))
+    with pytest.raises(ValueError, match=r"x0 must have shape \[4\]"):
+        simulate(plant, ZeroController(), np.zeros((5, 1)), np.zeros(3))
+    with pytest.raises(ValueError, match="NaN"):
+        simulate(plant, ZeroController(), np.full((5, 1), np.nan), np.zeros(4))
+    with pytest.raises(ValueError, match="at least one"):
+        evaluate({}, plant, ref, 2, 5, np.random.default_rng(0))
+    with pytest.raises(TypeError, match="Generator"):
+        evaluate([ZeroController()], plant, ref, 2, 5, rng=3)
