@@ -1,0 +1,277 @@
+"""Stage costs on the augmented state and their expectations under a Gaussian belief.
+
+- :class:`SaturatingCost`: ``c(x) = 1 - exp(-1/2 (x - t)^T W (x - t))`` (PILCO's saturating cost);
+- :class:`QuadraticCost`: ``c(x) = (x - t)^T W (x - t)``;
+- :func:`tracking_cost` / :func:`quadratic_tracking_cost`: the tracking-error costs on
+  ``x_tr = [x; x_r]`` with ``e = [I, -C_r] x_tr`` and ``Q_tr = [I, -C_r]^T Q [I, -C_r]`` (DESIGN §4).
+
+The expectations are written once as pure JAX functions (:func:`saturating_expected`,
+:func:`quadratic_expected`), usable under ``jax.jit``/``jax.grad``/``jax.lax.scan`` with float64 inputs inside
+``with jax.enable_x64(True):``. Each cost object exposes the bound pure callable ``cost.jax_expected(mean,
+cov)`` for the H-step propagation, and numpy-facing ``cost(x)`` / ``cost.expected(mean, cov)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_array, as_psd, as_vector
+
+__all__ = [
+    "QuadraticCost",
+    "SaturatingCost",
+    "cost_from_dict",
+    "quadratic_expected",
+    "quadratic_tracking_cost",
+    "quadratic_value",
+    "saturating_expected",
+    "saturating_value",
+    "tracking_cost",
+    "tracking_weight",
+]
+
+Array = jax.Array
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Pure JAX maths
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _quad_form(W: Array, d: Array) -> Array:
+    return jnp.einsum("...i,ij,...j->...", d, W, d)
+
+
+def saturating_value(W: Array, target: Array, x: Array) -> Array:
+    """``c(x) = 1 - exp(-1/2 (x - t)^T W (x - t))`` for ``x`` [..., d] -> [...]."""
+    return -jnp.expm1(-0.5 * _quad_form(W, x - target))
+
+
+def saturating_expected(W: Array, target: Array, mean: Array, cov: Array) -> Array:
+    """Closed-form ``E[c(x)]`` of the saturating cost for ``x ~ N(mean, cov)``.
+
+    ``E[c] = 1 - det(I + cov W)^{-1/2} exp(-1/2 d^T W (I + cov W)^{-1} d)``, ``d = mean - target``.
+
+    Computed with one LU factorisation of ``A = I + W cov`` (``det(I + cov W) = det(A)`` and
+    ``W (I + cov W)^{-1} = A^{-1} W``): no explicit inverse, and ``A`` is non-singular for any PSD ``W``
+    (including the rank-deficient tracking weights) and PSD ``cov``, since its eigenvalues are
+    ``1 + eig(cov^{1/2} W cov^{1/2}) >= 1``.
+
+    Parameters
+    ----------
+    W : Array [d, d]
+        Symmetric PSD weight.
+    target : Array [d]
+    mean : Array [d]
+    cov : Array [d, d]
+
+    Returns
+    -------
+    Array []
+        The expected cost, in ``[0, 1]``.
+    """
+    d = mean - target
+    A = jnp.eye(W.shape[0], dtype=cov.dtype) + W @ cov
+    _, logdet = jnp.linalg.slogdet(A)
+    quad = d @ jnp.linalg.solve(A, W @ d)
+    return -jnp.expm1(-0.5 * (logdet + quad))
+
+
+def quadratic_value(W: Array, target: Array, x: Array) -> Array:
+    """``c(x) = (x - t)^T W (x - t)`` for ``x`` [..., d] -> [...]."""
+    return _quad_form(W, x - target)
+
+
+def quadratic_expected(W: Array, target: Array, mean: Array, cov: Array) -> Array:
+    """Exact ``E[(x - t)^T W (x - t)] = tr(W cov) + d^T W d`` for ``x ~ N(mean, cov)``, ``d = mean - t``."""
+    d = mean - target
+    return jnp.sum(W * cov.T) + d @ W @ d
+
+
+_saturating_value_jit = jax.jit(saturating_value)
+_saturating_expected_jit = jax.jit(saturating_expected)
+_quadratic_value_jit = jax.jit(quadratic_value)
+_quadratic_expected_jit = jax.jit(quadratic_expected)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cost classes
+# ---------------------------------------------------------------------------------------------------------
+
+
+class _WeightedCost:
+    """A stage cost defined by a PSD weight ``W`` [d, d] and a target [d]."""
+
+    kind: ClassVar[str] = ""
+    _value = staticmethod(saturating_value)
+    _expected = staticmethod(saturating_expected)
+    _value_jit = staticmethod(_saturating_value_jit)
+    _expected_jit = staticmethod(_saturating_expected_jit)
+
+    def __init__(self, W: object, target: object = None) -> None:
+        self._W = as_psd("W", W)
+        dim = self._W.shape[0]
+        if dim < 1:
+            raise ValueError("W must be a non-empty square matrix [d, d]")
+        self._target = np.zeros(dim) if target is None else as_vector("target", target, dim).copy()
+        self._W.setflags(write=False)
+        self._target.setflags(write=False)
+
+    @property
+    def W(self) -> np.ndarray:
+        """Weight matrix [d, d] (read-only)."""
+        return self._W
+
+    @property
+    def target(self) -> np.ndarray:
+        """Target state [d] (read-only)."""
+        return self._target
+
+    @property
+    def dim(self) -> int:
+        """State dimension ``d``."""
+        return int(self._W.shape[0])
+
+    # --- pure JAX -----------------------------------------------------------------------------------
+    def jax_value(self, x: Array) -> Array:
+        """Pure ``c(x)`` for ``x`` [..., d] -> [...] (``W``, ``target`` are constants)."""
+        return self._value(jnp.asarray(self._W), jnp.asarray(self._target), x)
+
+    def jax_expected(self, mean: Array, cov: Array) -> Array:
+        """Pure ``E[c(x)]`` for ``x ~ N(mean [d], cov [d, d])``; jit/grad/scan-safe, call under x64."""
+        return self._expected(jnp.asarray(self._W), jnp.asarray(self._target), mean, cov)
+
+    # --- numpy-facing -------------------------------------------------------------------------------
+    def __call__(self, x: object) -> float | np.ndarray:
+        """Cost of a state ``x`` [d] (float) or of a batch [N, d] (array [N])."""
+        arr = as_array("x", x, (None, self.dim)) if np.ndim(x) == 2 else as_array("x", x, (self.dim,))
+        with jax.enable_x64(True):
+            out = np.asarray(self._value_jit(self._W, self._target, arr), dtype=np.float64)
+        return float(out) if out.ndim == 0 else out
+
+    def expected(self, mean: object, cov: object) -> float:
+        """Expected cost for ``x ~ N(mean [d], cov [d, d])``."""
+        mu = as_vector("mean", mean, self.dim)
+        s = as_psd("cov", cov, self.dim)
+        with jax.enable_x64(True):
+            return float(self._expected_jit(self._W, self._target, mu, s))
+
+    # --- persistence --------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """``{"kind": str, "W": array, "target": array}`` (copies)."""
+        return {"kind": self.kind, "W": np.array(self._W), "target": np.array(self._target)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> _WeightedCost:
+        """Rebuild from :meth:`to_dict` output."""
+        kind = str(np.asarray(data.get("kind", "")))
+        if kind != cls.kind:
+            raise ValueError(f"data describes a {kind!r} cost, expected {cls.kind!r}")
+        return cls(data["W"], data.get("target"))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(dim={self.dim})"
+
+
+class SaturatingCost(_WeightedCost):
+    """Saturating cost ``c(x) = 1 - exp(-1/2 (x - target)^T W (x - target))``.
+
+    Parameters
+    ----------
+    W : array_like [d, d]
+        Symmetric positive semi-definite weight (may be rank-deficient).
+    target : array_like [d], optional
+        Defaults to zero.
+
+    Notes
+    -----
+    ``expected(mean, cov) = 1 - det(I + cov W)^{-1/2} exp(-1/2 d^T W (I + cov W)^{-1} d)``, see
+    :func:`saturating_expected`.
+    """
+
+    kind: ClassVar[str] = "saturating"
+
+
+class QuadraticCost(_WeightedCost):
+    """Quadratic cost ``c(x) = (x - target)^T W (x - target)``, ``E[c] = tr(W cov) + d^T W d``.
+
+    Parameters
+    ----------
+    W : array_like [d, d]
+        Symmetric positive semi-definite weight.
+    target : array_like [d], optional
+        Defaults to zero.
+    """
+
+    kind: ClassVar[str] = "quadratic"
+    _value = staticmethod(quadratic_value)
+    _expected = staticmethod(quadratic_expected)
+    _value_jit = staticmethod(_quadratic_value_jit)
+    _expected_jit = staticmethod(_quadratic_expected_jit)
+
+
+def cost_from_dict(data: dict[str, Any]) -> SaturatingCost | QuadraticCost:
+    """Rebuild a :class:`SaturatingCost` or :class:`QuadraticCost` from ``cost.to_dict()`` output."""
+    kinds: dict[str, type[_WeightedCost]] = {"saturating": SaturatingCost, "quadratic": QuadraticCost}
+    kind = str(np.asarray(data.get("kind", "")))
+    if kind not in kinds:
+        raise ValueError(f"unknown cost kind {kind!r}; expected one of {sorted(kinds)}")
+    return kinds[kind].from_dict(data)  # type: ignore[return-value]
+
+
+def tracking_weight(Q: object, C_r: object) -> np.ndarray:
+    """Tracking weight on ``x_tr = [x; x_r]``: ``Q_tr = [I, -C_r]^T Q [I, -C_r]`` [n + p*Hr, n + p*Hr].
+
+    Parameters
+    ----------
+    Q : array_like [n, n]
+        Symmetric PSD weight on the tracking error ``e = x - C_r x_r``.
+    C_r : array_like [n, p*Hr]
+        Preview output map (``C_r x_r = S r_k``), from ``reference.augment(Hr)``.
+    """
+    Q_arr = as_psd("Q", Q)
+    n = Q_arr.shape[0]
+    C_arr = as_array("C_r", C_r, (n, None))
+    E = np.hstack([np.eye(n), -C_arr])
+    W = E.T @ Q_arr @ E
+    return 0.5 * (W + W.T)
+
+
+def tracking_cost(Q: object, C_r: object, sigma_c: float = 0.25) -> SaturatingCost:
+    """Saturating tracking cost ``1 - exp(-1/2 x_tr^T Q_tr x_tr / sigma_c^2)`` on ``x_tr = [x; x_r]``.
+
+    Parameters
+    ----------
+    Q : array_like [n, n]
+        PSD weight on the tracking error ``e = [I, -C_r] x_tr`` (DESIGN §4: ``Q = c^T c``).
+    C_r : array_like [n, p*Hr]
+        Preview output map.
+    sigma_c : float, default 0.25
+        Positive cost width (metres of tip error for ``Q = c^T c``).
+
+    Returns
+    -------
+    SaturatingCost
+        With ``W = Q_tr / sigma_c^2`` (rank ``rank(Q)``) and zero target.
+    """
+    width = _check_sigma_c(sigma_c)
+    return SaturatingCost(tracking_weight(Q, C_r) / width**2)
+
+
+def quadratic_tracking_cost(Q: object, C_r: object) -> QuadraticCost:
+    """Quadratic tracking cost ``x_tr^T Q_tr x_tr = e^T Q e`` on ``x_tr = [x; x_r]`` (the LQ stage cost)."""
+    return QuadraticCost(tracking_weight(Q, C_r))
+
+
+def _check_sigma_c(sigma_c: object) -> float:
+    try:
+        value = float(np.asarray(sigma_c, dtype=float))
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"sigma_c must be a positive float, got {type(sigma_c).__name__}") from exc
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"sigma_c must be a positive finite float, got {sigma_c}")
+    return value

@@ -1,0 +1,520 @@
+"""Tests of the sine-squashed linear and quadratic policies and their Gaussian moments."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gptrack_ctrl.policies import (
+    LinearPolicy,
+    QuadraticPolicy,
+    linear_moments,
+    load_policy,
+    n_pairs,
+    pairwise_indices,
+    pairwise_product_moments,
+    policy_from_dict,
+    quadratic_moments,
+    quadratic_v_moments,
+    sin_moments,
+)
+
+N_MC = 200_000
+Z = 5.0  # tolerance in standard errors (fixed seeds; ~1e-6 false-alarm rate per entry)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Monte Carlo helpers
+# ---------------------------------------------------------------------------------------------------------
+
+
+def mc_stats(x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+    """Sample mean/cov(u)/cov(x, u) with the standard error of every entry."""
+    n = len(u)
+    xc, uc = x - x.mean(0), u - u.mean(0)
+    uu = uc[:, :, None] * uc[:, None, :]
+    xu = xc[:, :, None] * uc[:, None, :]
+    return {
+        "M": u.mean(0), "M_se": u.std(0) / np.sqrt(n),
+        "S": uu.mean(0), "S_se": uu.std(0) / np.sqrt(n),
+        "C": xu.mean(0), "C_se": xu.std(0) / np.sqrt(n),
+    }
+
+
+def assert_mc(stats: dict[str, np.ndarray], M: np.ndarray, S: np.ndarray, C: np.ndarray, slack: float = 0.0):
+    """Every entry of (M, S, C) within Z standard errors (+ ``slack``) of the Monte Carlo estimate."""
+    for key, exact in (("M", M), ("S", S), ("C", C)):
+        err = np.abs(stats[key] - exact)
+        tol = Z * stats[key + "_se"] + slack + 1e-12
+        assert np.all(err <= tol), f"{key}: max |err|/tol = {np.max(err / tol):.2f}\n{stats[key]}\n{exact}"
+
+
+def random_gaussian(rng: np.random.Generator, q: int, mean_scale: float, cov_scale: float, rank: int | None = None):
+    A = rng.standard_normal((q, rank or q))
+    cov = cov_scale * A @ A.T / (rank or q)
+    return mean_scale * rng.standard_normal(q), cov
+
+
+# Regimes: (name, K scale, input mean scale, input cov scale) -> var(v) from ~1e-3 (linear) to ~10 (saturated)
+REGIMES = [("near_linear", 0.05, 0.3, 0.05), ("moderate", 0.5, 0.5, 0.5), ("saturated", 1.0, 1.0, 4.0)]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Sine moments
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("m", [1, 3])
+@pytest.mark.parametrize("var_scale", [0.01, 1.0, 9.0])
+def test_sin_moments_match_monte_carlo(m: int, var_scale: float) -> None:
+    rng = np.random.default_rng(10 + m)
+    mean_v, cov_v = random_gaussian(rng, m, 1.0, var_scale)
+    u_max = rng.uniform(0.5, 3.0, m)
+    v = rng.multivariate_normal(mean_v, cov_v, size=N_MC)
+    u = u_max * np.sin(v)
+    with jax.enable_x64(True):
+        M, S, C = (np.asarray(a) for a in sin_moments(jnp.asarray(mean_v), jnp.asarray(cov_v), jnp.asarray(u_max)))
+    assert_mc(mc_stats(v, u), M, S, C)
+
+
+def test_sin_moments_mc_check_rejects_naive_formula() -> None:
+    """The Monte Carlo check has power: dropping the exp(-s/2) damping of the mean is caught."""
+    rng = np.random.default_rng(3)
+    mean_v, cov_v = np.array([0.7, -0.4]), np.array([[1.0, 0.3], [0.3, 0.5]])
+    u_max = np.array([2.0, 1.0])
+    v = rng.multivariate_normal(mean_v, cov_v, size=N_MC)
+    stats = mc_stats(v, u_max * np.sin(v))
+    with jax.enable_x64(True):
+        M, S, C = (np.asarray(a) for a in sin_moments(jnp.asarray(mean_v), jnp.asarray(cov_v), jnp.asarray(u_max)))
+    assert_mc(stats, M, S, C)
+    with pytest.raises(AssertionError):
+        assert_mc(stats, u_max * np.sin(mean_v), S, C)
+    with pytest.raises(AssertionError):
+        assert_mc(stats, M, S * 1.02, C)
+
+
+def test_sin_moments_huge_variance_is_finite() -> None:
+    """var(v) >> 700: exp(-s/2) underflows and expm1(s) overflows; the result and its gradient stay finite."""
+    mean_v, u_max = jnp.array([0.3, -1.0]), jnp.array([2.0, 1.0])
+    with jax.enable_x64(True):
+        cov_v = jnp.array([[2000.0, 1500.0], [1500.0, 1800.0]])
+        M, S, C = sin_moments(mean_v, cov_v, u_max)
+        grad = jax.grad(lambda c: jnp.sum(sin_moments(mean_v, c, u_max)[1]))(cov_v)
+    np.testing.assert_allclose(M, 0.0, atol=1e-300)
+    np.testing.assert_allclose(S, np.diag(np.asarray(u_max) ** 2 / 2), atol=1e-12)  # uniform phase
+    assert np.all(np.isfinite(C)) and np.all(np.isfinite(grad))
+
+
+def test_sin_moments_deterministic_input() -> None:
+    with jax.enable_x64(True):
+        M, S, C = sin_moments(jnp.array([0.3, -1.2]), jnp.zeros((2, 2)), jnp.array([2.0, 5.0]))
+    np.testing.assert_allclose(M, [2 * np.sin(0.3), 5 * np.sin(-1.2)], rtol=1e-14)
+    np.testing.assert_allclose(S, 0.0, atol=1e-15)
+    np.testing.assert_allclose(C, 0.0, atol=1e-15)
+    assert M.dtype == jnp.float64
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Linear policy
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("q,m", [(3, 1), (6, 2)])
+@pytest.mark.parametrize("regime", REGIMES, ids=[r[0] for r in REGIMES])
+def test_linear_moments_match_monte_carlo(q: int, m: int, regime: tuple) -> None:
+    _, k_scale, mean_scale, cov_scale = regime
+    rng = np.random.default_rng(100 * q + m)
+    policy = LinearPolicy(k_scale * rng.standard_normal((m, q)), 0.3 * rng.standard_normal(m),
+                          rng.uniform(1.0, 10.0, m))
+    mean, cov = random_gaussian(rng, q, mean_scale, cov_scale)
+    x = rng.multivariate_normal(mean, cov, size=N_MC)
+    M, S, C = policy.moments(mean, cov)
+    assert M.shape == (m,) and S.shape == (m, m) and C.shape == (q, m)
+    assert M.dtype == np.float64
+    assert_mc(mc_stats(x, policy(x)), M, S, C)
+
+
+def test_linear_moments_rank_deficient_input() -> None:
+    """A singular input covariance (e.g. deterministic reference states) needs no inverse."""
+    rng = np.random.default_rng(7)
+    q, m = 5, 2
+    policy = LinearPolicy.random(q, m, [3.0, 1.0], rng, scale=0.8)
+    mean, cov = random_gaussian(rng, q, 0.5, 1.0, rank=2)
+    x = rng.multivariate_normal(mean, cov, size=N_MC)
+    M, S, C = policy.moments(mean, cov)
+    assert np.all(np.isfinite(S)) and np.all(np.isfinite(C))
+    assert_mc(mc_stats(x, policy(x)), M, S, C)
+
+
+def test_small_gain_linear_policy_is_linear_map() -> None:
+    rng = np.random.default_rng(1)
+    K = 1e-3 * rng.standard_normal((2, 4))
+    u_max = np.array([10.0, 4.0])
+    policy = LinearPolicy(K, np.zeros(2), u_max)
+    x = rng.standard_normal((50, 4))
+    u = policy(x)
+    np.testing.assert_allclose(u, (x @ K.T) * u_max, rtol=1e-4, atol=1e-12)
+    M, S, C = policy.moments(np.zeros(4), np.eye(4))
+    np.testing.assert_allclose(S, np.diag(u_max) @ K @ K.T @ np.diag(u_max), rtol=1e-4)
+    np.testing.assert_allclose(C, K.T * u_max, rtol=1e-4)
+
+
+def test_call_single_and_batch() -> None:
+    rng = np.random.default_rng(2)
+    policy = LinearPolicy.random(3, 2, 5.0, rng, scale=1.0)
+    X = rng.standard_normal((7, 3))
+    U = policy(X)
+    assert U.shape == (7, 2) and U.dtype == np.float64
+    np.testing.assert_allclose(policy(X[3]), U[3], rtol=1e-14)
+    np.testing.assert_allclose(U, 5.0 * np.sin(X @ policy.K.T + policy.b), rtol=1e-13)
+    assert np.all(np.abs(U) <= 5.0)
+
+
+def test_from_lq_small_signal_equivalent() -> None:
+    rng = np.random.default_rng(4)
+    K = rng.standard_normal((2, 5))
+    tracker = SimpleNamespace(K=K, u_max=np.array([10.0, 3.0]))
+    policy = LinearPolicy.from_lq(tracker)
+    np.testing.assert_allclose(policy.K, -K / np.array([[10.0], [3.0]]))
+    np.testing.assert_array_equal(policy.b, 0.0)
+    np.testing.assert_array_equal(policy.u_max, [10.0, 3.0])
+    x = 1e-4 * rng.standard_normal(5)
+    np.testing.assert_allclose(policy(x), -K @ x, rtol=1e-6)  # same sign and scale as u = -K x
+    # large signals saturate at +-u_max like the clipped LQ input
+    big = 1e3 * np.sign(-K[0]) / 5.0
+    assert abs(policy(big)[0]) <= 10.0
+    # scalar u_max broadcasts
+    policy1 = LinearPolicy.from_lq(SimpleNamespace(K=K[:1], u_max=10.0))
+    np.testing.assert_allclose(policy1.K, -K[:1] / 10.0)
+
+
+def test_from_lq_requires_u_max() -> None:
+    with pytest.raises(ValueError, match="u_max"):
+        LinearPolicy.from_lq(SimpleNamespace(K=np.ones((1, 3)), u_max=None))
+    with pytest.raises(ValueError, match="u_max"):
+        LinearPolicy.from_lq(SimpleNamespace(K=np.ones((1, 3)), u_max=-1.0))
+    with pytest.raises(ValueError, match="tracker.K"):
+        LinearPolicy.from_lq(SimpleNamespace(K=np.ones(3), u_max=1.0))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Quadratic policy
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_pairwise_order_is_row_major_upper_triangle() -> None:
+    rows, cols = pairwise_indices(3)
+    assert list(zip(rows.tolist(), cols.tolist(), strict=True)) == [
+        (0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    assert n_pairs(3) == 6
+    # one weight on z_(0,2) only: v = x0 * x2
+    L = np.zeros((1, 6))
+    L[0, 2] = 1.0
+    policy = QuadraticPolicy(np.zeros((1, 3)), L, np.zeros(1), 1.0)
+    x = np.array([0.3, 0.7, -0.5])
+    np.testing.assert_allclose(policy(x), np.sin([0.3 * -0.5]), rtol=1e-14)
+
+
+@pytest.mark.parametrize("q,m", [(3, 1), (5, 2)])
+def test_quadratic_v_moments_match_monte_carlo(q: int, m: int) -> None:
+    rng = np.random.default_rng(200 + 10 * q + m)
+    policy = QuadraticPolicy.random(q, m, 1.0, rng, scale=0.6)
+    policy = policy.with_params(policy.params + 0.2 * rng.standard_normal(policy.n_params))
+    mean, cov = random_gaussian(rng, q, 0.7, 0.6)
+    x = rng.multivariate_normal(mean, cov, size=N_MC)
+    rows, cols = pairwise_indices(q)
+    v = x @ policy.K.T + (x[:, rows] * x[:, cols]) @ policy.L.T + policy.b
+    mean_v, cov_v, cov_xv = policy.v_moments(mean, cov)
+    assert_mc(mc_stats(x, v), mean_v, cov_v, cov_xv)
+    # power: the fourth-moment term 2 tr(A s A s) matters here
+    with jax.enable_x64(True):
+        K, L, b = jnp.asarray(policy.K), jnp.asarray(policy.L), jnp.asarray(policy.b)
+        _, cov_v_no_quad, _ = jax.jit(quadratic_v_moments)(K, 0.0 * L, b, mean, cov)
+    with pytest.raises(AssertionError):
+        assert_mc(mc_stats(x, v), mean_v, np.asarray(cov_v_no_quad), cov_xv)
+
+
+def test_pairwise_product_moments_match_monte_carlo() -> None:
+    rng = np.random.default_rng(5)
+    q = 4
+    mean, cov = random_gaussian(rng, q, 0.8, 0.7)
+    x = rng.multivariate_normal(mean, cov, size=N_MC)
+    rows, cols = pairwise_indices(q)
+    z = x[:, rows] * x[:, cols]
+    with jax.enable_x64(True):
+        Ez, Szz, Cxz = (np.asarray(a) for a in jax.jit(pairwise_product_moments)(mean, cov))
+    assert Ez.shape == (10,) and Szz.shape == (10, 10) and Cxz.shape == (4, 10)
+    assert_mc(mc_stats(x, z), Ez, Szz, Cxz)
+
+
+def test_quadratic_v_moments_equal_feature_route() -> None:
+    """Matrix route (x^T A x) equals the explicit E[z], cov(z), cov(x, z) route to rounding."""
+    rng = np.random.default_rng(6)
+    q, m = 6, 2
+    K, L, b = rng.standard_normal((m, q)), rng.standard_normal((m, n_pairs(q))), rng.standard_normal(m)
+    mean, cov = random_gaussian(rng, q, 1.0, 1.0)
+    with jax.enable_x64(True):
+        out = jax.jit(quadratic_v_moments)(K, L, b, mean, cov)
+        out += jax.jit(pairwise_product_moments)(mean, cov)
+    mv, Sv, Cxv, Ez, Szz, Cxz = (np.asarray(a) for a in out)
+    W = np.hstack([K, L])
+    joint = np.block([[cov, Cxz], [Cxz.T, Szz]])
+    np.testing.assert_allclose(mv, K @ mean + L @ Ez + b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Sv, W @ joint @ W.T, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(Cxv, cov @ K.T + Cxz @ L.T, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("q,m", [(3, 1), (6, 2)])
+@pytest.mark.parametrize("regime", REGIMES, ids=[r[0] for r in REGIMES])
+def test_quadratic_moments_exact_under_moment_matched_v(q: int, m: int, regime: tuple) -> None:
+    """(M, S, C) are exact for u = u_max sin(v) with (x, v) jointly Gaussian with the exact v moments."""
+    _, k_scale, mean_scale, cov_scale = regime
+    rng = np.random.default_rng(300 + 10 * q + m)
+    policy = QuadraticPolicy(k_scale * rng.standard_normal((m, q)), k_scale * rng.standard_normal((m, n_pairs(q))),
+                             0.3 * rng.standard_normal(m), rng.uniform(1.0, 5.0, m))
+    mean, cov = random_gaussian(rng, q, mean_scale, cov_scale)
+    mean_v, cov_v, cov_xv = policy.v_moments(mean, cov)
+    joint_mean = np.concatenate([mean, mean_v])
+    joint_cov = np.block([[cov, cov_xv], [cov_xv.T, cov_v]])
+    xv = rng.multivariate_normal(joint_mean, joint_cov, size=N_MC)
+    x, v = xv[:, :q], xv[:, q:]
+    M, S, C = policy.moments(mean, cov)
+    assert_mc(mc_stats(x, policy.u_max * np.sin(v)), M, S, C)
+
+
+def test_quadratic_moments_close_to_true_monte_carlo_for_mild_curvature() -> None:
+    """Small var(v) and small L: v is nearly Gaussian and the moment-matched result tracks the true output.
+
+    (For var(v) ~ 1 the Gaussian approximation of v is not accurate even for small L, because x^T A x is
+    largest where cos(K x) averages out; that is PILCO's approximation, not checked here.)
+    """
+    rng = np.random.default_rng(8)
+    q, m = 4, 2
+    policy = QuadraticPolicy(0.5 * rng.standard_normal((m, q)), 0.1 * rng.standard_normal((m, n_pairs(q))),
+                             np.zeros(m), [2.0, 1.0])
+    mean, cov = random_gaussian(rng, q, 0.5, 0.05)
+    x = rng.multivariate_normal(mean, cov, size=N_MC)
+    M, S, C = policy.moments(mean, cov)
+    assert_mc(mc_stats(x, policy(x)), M, S, C, slack=5e-3)
+
+
+def test_quadratic_from_linear_matches_linear() -> None:
+    rng = np.random.default_rng(9)
+    lin = LinearPolicy(rng.standard_normal((2, 4)), rng.standard_normal(2), [3.0, 1.0])
+    quad = QuadraticPolicy.from_linear(lin)
+    assert quad.L.shape == (2, 10) and not quad.L.any()
+    x = rng.standard_normal((5, 4))
+    np.testing.assert_allclose(quad(x), lin(x), rtol=1e-14)
+    mean, cov = random_gaussian(rng, 4, 0.5, 0.5)
+    for a, b in zip(quad.moments(mean, cov), lin.moments(mean, cov), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    with pytest.raises(TypeError):
+        QuadraticPolicy.from_linear(quad)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Parameters, JAX entry points, gradients
+# ---------------------------------------------------------------------------------------------------------
+
+
+def make_policies(rng: np.random.Generator) -> list:
+    return [LinearPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.7),
+            QuadraticPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.4)]
+
+
+def test_params_round_trip_and_order() -> None:
+    rng = np.random.default_rng(11)
+    lin, quad = make_policies(rng)
+    assert lin.n_params == 2 * 4 + 2 and quad.n_params == 2 * 4 + 2 * 10 + 2
+    np.testing.assert_array_equal(lin.params, np.concatenate([lin.K.ravel(), lin.b]))
+    np.testing.assert_array_equal(quad.params, np.concatenate([quad.K.ravel(), quad.L.ravel(), quad.b]))
+    for policy in (lin, quad):
+        theta = rng.standard_normal(policy.n_params)
+        new = policy.with_params(theta)
+        assert type(new) is type(policy)
+        np.testing.assert_array_equal(new.params, theta)
+        np.testing.assert_array_equal(new.u_max, policy.u_max)
+        np.testing.assert_array_equal(policy.with_params(policy.params).params, policy.params)
+        assert not np.array_equal(policy.params, theta)  # original untouched
+        with pytest.raises(ValueError, match="theta"):
+            policy.with_params(theta[:-1])
+        with pytest.raises(ValueError, match="NaN"):
+            policy.with_params(np.full(policy.n_params, np.nan))
+
+
+def test_params_are_read_only_copies() -> None:
+    K = np.ones((1, 2))
+    policy = LinearPolicy(K, [0.0], 1.0)
+    K[0, 0] = 5.0
+    assert policy.K[0, 0] == 1.0
+    with pytest.raises(ValueError):
+        policy.K[0, 0] = 2.0
+
+
+@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+def test_jax_moments_and_apply_match_numpy_methods(kind: int) -> None:
+    rng = np.random.default_rng(12)
+    policy = make_policies(rng)[kind]
+    mean, cov = random_gaussian(rng, 4, 0.5, 0.5)
+    x = rng.standard_normal((3, 4))
+    with jax.enable_x64(True):
+        theta = policy.jax_params()
+        assert isinstance(theta, jax.Array) and theta.dtype == jnp.float64
+        out = jax.jit(policy.jax_moments)(theta, jnp.asarray(mean), jnp.asarray(cov))
+        u = jax.jit(policy.jax_apply)(theta, jnp.asarray(x))
+    for a, b in zip(out, policy.moments(mean, cov), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(u, policy(x), rtol=1e-13)
+
+
+@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+def test_jax_moments_inside_scan(kind: int) -> None:
+    rng = np.random.default_rng(13)
+    policy = make_policies(rng)[kind]
+    means = 0.5 * rng.standard_normal((5, 4))
+    _, cov = random_gaussian(rng, 4, 0.5, 0.5)
+    with jax.enable_x64(True):
+        theta = policy.jax_params()
+
+        def step(carry, mean):
+            M, S, C = policy.jax_moments(theta, mean, jnp.asarray(cov))
+            return carry + jnp.sum(M), (M, S, C)
+
+        total, (Ms, Ss, Cs) = jax.lax.scan(step, jnp.zeros(()), jnp.asarray(means))
+    for i in range(5):
+        M, S, C = policy.moments(means[i], cov)
+        np.testing.assert_allclose(Ms[i], M, rtol=1e-12)
+        np.testing.assert_allclose(Ss[i], S, rtol=1e-12)
+        np.testing.assert_allclose(Cs[i], C, rtol=1e-12)
+
+
+def central_fd(f, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h
+        g[idx] = (f(x + e) - f(x - e)) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+def test_gradients_match_finite_differences(kind: int) -> None:
+    rng = np.random.default_rng(14)
+    policy = make_policies(rng)[kind]
+    q, m = policy.q, policy.m
+    mean, cov = random_gaussian(rng, q, 0.6, 0.8)
+    wM, wS, wC = rng.standard_normal(m), rng.standard_normal((m, m)), rng.standard_normal((q, m))
+    with jax.enable_x64(True):
+        def scalar(theta, mu, s):
+            M, S, C = policy.jax_moments(theta, mu, s)
+            return jnp.sum(wM * M) + jnp.sum(wS * S) + jnp.sum(wC * C)
+
+        f = jax.jit(scalar)
+        theta0, mu0, s0 = policy.jax_params(), jnp.asarray(mean), jnp.asarray(cov)
+        grads = jax.jit(jax.grad(scalar, argnums=(0, 1, 2)))(theta0, mu0, s0)
+        fd = (
+            central_fd(lambda t: float(f(jnp.asarray(t), mu0, s0)), np.asarray(theta0)),
+            central_fd(lambda mu: float(f(theta0, jnp.asarray(mu), s0)), mean),
+            central_fd(lambda s: float(f(theta0, mu0, jnp.asarray(s))), cov),
+        )
+    for g, g_fd, name in zip(grads, fd, ("theta", "mean", "cov"), strict=True):
+        g = np.asarray(g)
+        assert np.all(np.isfinite(g))
+        np.testing.assert_allclose(g, g_fd, rtol=1e-6, atol=1e-8 * np.abs(g_fd).max(), err_msg=name)
+
+
+def test_pure_functions_agree_with_linear_special_case() -> None:
+    rng = np.random.default_rng(15)
+    K, b, u_max = rng.standard_normal((2, 3)), rng.standard_normal(2), np.array([1.0, 2.0])
+    mean, cov = random_gaussian(rng, 3, 0.5, 0.5)
+    with jax.enable_x64(True):
+        a = linear_moments(*(jnp.asarray(v) for v in (K, b, u_max, mean, cov)))
+        c = quadratic_moments(*(jnp.asarray(v) for v in (K, np.zeros((2, 6)), b, u_max, mean, cov)))
+    for x, y in zip(a, c, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-13, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Random init, persistence
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_random_is_reproducible_and_needs_generator() -> None:
+    a = QuadraticPolicy.random(3, 1, 10.0, np.random.default_rng(0), scale=0.2)
+    b = QuadraticPolicy.random(3, 1, 10.0, np.random.default_rng(0), scale=0.2)
+    np.testing.assert_array_equal(a.params, b.params)
+    np.testing.assert_array_equal(a.b, 0.0)
+    with pytest.raises(TypeError, match="Generator"):
+        LinearPolicy.random(3, 1, 10.0, 0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="q"):
+        LinearPolicy.random(0, 1, 10.0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="scale"):
+        LinearPolicy.random(2, 1, 10.0, np.random.default_rng(0), scale=-1.0)
+
+
+def test_save_load_and_dict_round_trip(tmp_path) -> None:
+    rng = np.random.default_rng(16)
+    for policy in make_policies(rng):
+        path = policy.save(tmp_path / f"policy_{policy.kind}")
+        assert path.suffix == ".npz" and path.exists()
+        for loaded in (load_policy(path), type(policy).load(path), policy_from_dict(policy.to_dict()),
+                       type(policy).from_dict(policy.to_dict())):
+            assert type(loaded) is type(policy)
+            np.testing.assert_array_equal(loaded.params, policy.params)
+            np.testing.assert_array_equal(loaded.u_max, policy.u_max)
+    with pytest.raises(ValueError, match="quadratic"):
+        QuadraticPolicy.load(tmp_path / "policy_linear.npz")
+    with pytest.raises(ValueError, match="kind"):
+        policy_from_dict({"kind": "cubic"})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Bad input
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_bad_construction_raises() -> None:
+    with pytest.raises(ValueError, match=r"K must have shape \[\*, \*\]"):
+        LinearPolicy(np.ones(3), [0.0], 1.0)
+    with pytest.raises(ValueError, match="K contains NaN"):
+        LinearPolicy(np.array([[np.nan, 1.0]]), [0.0], 1.0)
+    with pytest.raises(ValueError, match=r"b must have shape \[2\]"):
+        LinearPolicy(np.ones((2, 3)), [0.0], 1.0)
+    with pytest.raises(ValueError, match="u_max must be positive"):
+        LinearPolicy(np.ones((1, 3)), [0.0], 0.0)
+    with pytest.raises(ValueError, match="u_max must be positive"):
+        LinearPolicy(np.ones((2, 3)), [0.0, 0.0], [1.0, -1.0])
+    with pytest.raises(ValueError, match=r"u_max must have shape \[2\]"):
+        LinearPolicy(np.ones((2, 3)), [0.0, 0.0], [1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="u_max"):
+        LinearPolicy(np.ones((1, 3)), [0.0], None)
+    with pytest.raises(ValueError, match="u_max contains NaN"):
+        LinearPolicy(np.ones((1, 3)), [0.0], np.inf)
+    with pytest.raises(ValueError, match=r"L must have shape \[1, 6\]"):
+        QuadraticPolicy(np.ones((1, 3)), np.ones((1, 5)), [0.0], 1.0)
+    with pytest.raises(TypeError, match="K must be a real array"):
+        LinearPolicy("abc", [0.0], 1.0)
+
+
+def test_bad_call_and_moment_inputs_raise() -> None:
+    policy = LinearPolicy(np.ones((1, 3)), [0.0], 1.0)
+    with pytest.raises(ValueError, match=r"x_tr must have shape \[3\]"):
+        policy(np.ones(4))
+    with pytest.raises(ValueError, match=r"x_tr must have shape \[\*, 3\]"):
+        policy(np.ones((2, 4)))
+    with pytest.raises(ValueError, match="x_tr contains NaN"):
+        policy(np.array([0.0, np.nan, 1.0]))
+    with pytest.raises(ValueError, match=r"mean must have shape \[3\]"):
+        policy.moments(np.zeros(2), np.eye(3))
+    with pytest.raises(ValueError, match="cov must be a square matrix"):
+        policy.moments(np.zeros(3), np.eye(2))
+    with pytest.raises(ValueError, match="cov must be positive semi-definite"):
+        policy.moments(np.zeros(3), -np.eye(3))
+    with pytest.raises(ValueError, match="cov must be symmetric"):
+        policy.moments(np.zeros(3), np.triu(np.ones((3, 3))))
+    with pytest.raises(ValueError, match="mean contains NaN"):
+        policy.moments(np.array([0.0, np.nan, 0.0]), np.eye(3))
