@@ -1,1 +1,27 @@
-"""gptrack_ctrl: reference tracking with preview, classical LQ beside the GP self-tuning regulator."""
+"""gptrack_ctrl: reference tracking with preview, classical LQ beside the GP self-tuning regulator.
+
+Classical: :func:`design_lq_tracker` (augmented-state LQ tracking on a CasADi linearisation).
+Learned: :class:`SelfTuningRegulator` (Hall, Rasmussen & Maciejowski 2011). Both give controllers with the
+same call ``ctrl(x, preview) -> u`` that :func:`simulate` and :func:`evaluate` run on the true plant.
+"""
+
+from .costs import QuadraticCost, SaturatingCost, tracking_cost
+from .dynamics import DynamicsModel
+from .gp import GPModel
+from .lq import LQTracker, design_lq_tracker, tune_lq_tracker
+from .optimize import optimize_policy
+from .plants import CartPole, DoubleCartPole, Plant
+from .policies import LinearPolicy, QuadraticPolicy
+from .propagate import long_term_cost, predict_trajectory
+from .reference import LinearReference, cart_position_map
+from .regulator import LearnedTracker, SelfTuningRegulator
+from .simulate import TipCost, Trajectory, ZeroController, evaluate, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CartPole", "DoubleCartPole", "DynamicsModel", "GPModel", "LQTracker", "LearnedTracker", "LinearPolicy",
+    "LinearReference", "Plant", "QuadraticCost", "QuadraticPolicy", "SaturatingCost", "SelfTuningRegulator",
+    "TipCost", "Trajectory", "ZeroController", "cart_position_map", "design_lq_tracker", "evaluate",
+    "long_term_cost", "optimize_policy", "predict_trajectory", "simulate", "tracking_cost", "tune_lq_tracker",
+]

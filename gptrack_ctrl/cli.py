@@ -1,15 +1,113 @@
-"""The ``gptrack-ctrl`` command."""
+"""The ``gptrack-ctrl`` command: learned GP tracker beside the best LQ tracker.
+
+``gptrack-ctrl compare`` (the main job) learns a tracker with the paper's interaction budget, tunes the
+best-R LQ tracker, evaluates both (and the zero input) on the same sampled references, prints the Markdown
+table, and writes a PNG with one tracking trajectory of each and the learning curve.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .lq import tune_lq_tracker
+from .plants import CartPole, DoubleCartPole, Plant
+from .reference import LinearReference, cart_position_map
+from .regulator import SelfTuningRegulator
+from .simulate import ZeroController, evaluate
+
+
+def paper_problem(name: str) -> tuple[Plant, LinearReference, int | None]:
+    """The paper's plant and reference class (DESIGN §5) by name, and the forced ``Hr`` if any.
+
+    ``"cartpole"``: first-order reference ``a = 0.98`` with stationary std ``l`` moving the cart.
+    ``"double"``: sinusoid of 0.8 rad/s with amplitude ``~ N(0, l^2)``; preview ``[position, rate]``
+    (``p = 2``), so ``Hr = 1``.
+    """
+    if name == "cartpole":
+        plant = CartPole()
+        return plant, LinearReference.first_order(0.98, plant.l, cart_position_map(plant.n)), None
+    if name == "double":
+        plant = DoubleCartPole()
+        return plant, LinearReference.sinusoid(0.8, plant.dt, plant.l1, cart_position_map(plant.n, 2)), 1
+    raise ValueError(f"unknown plant {name!r}: choose 'cartpole' or 'double'")
+
+
+def compare(args: argparse.Namespace) -> int:
+    """Run the learned-vs-LQ comparison and write its outputs to ``args.out``."""
+    from .plots import _pyplot, plot_learning_curve, plot_tracking, save_figure
+
+    plant, reference, forced_Hr = paper_problem(args.plant)
+    Hr = forced_Hr or args.Hr
+    if forced_Hr and args.Hr != forced_Hr:
+        print(f"note: the {args.plant} sinusoid preview is [position, rate]; using Hr = {forced_Hr}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    say = (lambda *a: None) if args.quiet else print
+    t0 = time.perf_counter()
+
+    say(f"learning a {args.policy} tracker on {type(plant).__name__} (Hr = {Hr}, seed {args.seed}) ...")
+    stc = SelfTuningRegulator(plant, reference, Hr, policy=args.policy, progress=not args.quiet)
+    stc.fit(iterations=args.iterations, rng=np.random.default_rng(args.seed))
+    learned = stc.controller
+    t_learn = time.perf_counter() - t0
+    say(stc.history_table())
+
+    say("tuning the best-R LQ tracker ...")
+    T = round(args.seconds / plant.dt)
+    lq, sweep = tune_lq_tracker(plant, reference, Hr, horizon=stc.H, n_trajectories=args.n_eval, T=T,
+                                rng=np.random.default_rng(args.seed + 1000))
+    say(f"best R = {sweep.best_R:.3g}")
+
+    controllers = {f"learned {args.policy}": learned, f"LQ (R={sweep.best_R:.2g}, H={stc.H})": lq,
+                   "zero input": ZeroController(plant.m, Hr)}
+    table = evaluate(controllers, plant, reference, args.n_eval, T, np.random.default_rng(args.seed + 2000),
+                     keep_trajectories=True, progress=not args.quiet)
+    print(f"\n{type(plant).__name__}, Hr = {Hr}: average stage cost over {args.n_eval} references of "
+          f"{args.seconds:g} s (learned after {sum(t.T for t in stc.rollouts) * plant.dt:.0f} s of interaction)\n")
+    print(table.to_markdown())
+
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.5))
+    plot_tracking({name: trajs[0] for name, trajs in table.trajectories.items() if "zero" not in name},
+                  plant, ax1, S=reference.S)
+    ax1.set_title(f"{type(plant).__name__}: one reference, Hr = {Hr}")
+    plot_learning_curve(stc.history, ax2, baseline=float(table.mean[1]))
+    ax2.set_title("learning curve")
+    png = save_figure(fig, out / f"compare_{args.plant}_Hr{Hr}_seed{args.seed}.png")
+    learned.save(out / "learned_tracker.npz")
+    lq.save(out / "lq_tracker.npz")
+    summary = {"plant": args.plant, "Hr": Hr, "seed": args.seed, "names": table.names,
+               "mean": table.mean.tolist(), "stderr": table.stderr.tolist(), "best_R": sweep.best_R,
+               "history": stc.history_dicts(), "fit_seconds": t_learn,
+               "total_seconds": time.perf_counter() - t0}
+    (out / "compare.json").write_text(json.dumps(summary, indent=2))
+    say(f"\nwrote {png}, {out / 'compare.json'} and the two controllers; "
+        f"learning took {t_learn:.0f} s, everything {time.perf_counter() - t0:.0f} s")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Argument parser of the ``gptrack-ctrl`` command."""
-    parser = argparse.ArgumentParser(prog="gptrack-ctrl", description=__doc__)
-    parser.add_subparsers(dest="command")
+    parser = argparse.ArgumentParser(prog="gptrack-ctrl", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command")
+    cmp_ = sub.add_parser("compare", help="learned GP tracker vs the best LQ tracker (the main job)")
+    cmp_.add_argument("--plant", choices=("cartpole", "double"), default="cartpole")
+    cmp_.add_argument("--Hr", type=int, default=3, help="preview samples (default 3)")
+    cmp_.add_argument("--policy", choices=("linear", "quadratic"), default="linear")
+    cmp_.add_argument("--seed", type=int, default=0)
+    cmp_.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs")
+    cmp_.add_argument("--n-eval", type=int, default=20, help="evaluation references (default 20)")
+    cmp_.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference")
+    cmp_.add_argument("--out", default="gptrack_out", help="output folder (default ./gptrack_out)")
+    cmp_.add_argument("--quiet", action="store_true", help="no progress output, only the table")
+    cmp_.set_defaults(func=compare)
     return parser
 
 
@@ -19,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
-    return 0
+        return 0
+    if getattr(args, "Hr", 1) < 1:
+        parser.error("--Hr must be >= 1")
+    return args.func(args)
 
 
 if __name__ == "__main__":

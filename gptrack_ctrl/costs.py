@@ -136,6 +136,11 @@ class _WeightedCost:
         """State dimension ``d``."""
         return int(self._W.shape[0])
 
+    @property
+    def cache_key(self) -> tuple:
+        """Identifies the constants baked into compiled propagations."""
+        return (self.kind, self._W.tobytes(), self._target.tobytes())
+
     # --- pure JAX -----------------------------------------------------------------------------------
     def jax_value(self, x: Array) -> Array:
         """Pure ``c(x)`` for ``x`` [..., d] -> [...] (``W``, ``target`` are constants)."""
@@ -275,3 +280,132 @@ def _check_sigma_c(sigma_c: object) -> float:
     if not np.isfinite(value) or value <= 0:
         raise ValueError(f"sigma_c must be a positive finite float, got {sigma_c}")
     return value
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Exact tip-distance cost (trigonometric augmentation)
+# ---------------------------------------------------------------------------------------------------------
+
+
+def tip_error_moments(G_x: Array, G_t: Array, g: Array, angles: np.ndarray, mean: Array,
+                      cov: Array) -> tuple[Array, Array]:
+    r"""Moments of the tip-to-reference-point vector ``e = G_x x_tr + G_t t + g`` [2].
+
+    ``t = [sin th_1, cos th_1, sin th_2, cos th_2, ...]`` are the link angles' sines and cosines, whose exact
+    Gaussian moments come from :func:`gptrack_ctrl.policies.sin_moments` at ``v = [th_i, th_i + pi/2]``;
+    ``cov(x_tr, t) = cov(x_tr, v) diag(g_v)`` (Stein's lemma) needs no inverse. ``(x_tr, t)`` is then treated
+    as jointly Gaussian (PILCO's trigonometric augmentation).
+
+    Parameters
+    ----------
+    G_x : Array [2, q]
+    G_t : Array [2, 2k]
+    g : Array [2]
+    angles : ndarray [k] of int
+        Indices of the link angles in ``x_tr`` (static).
+    mean : Array [q]
+    cov : Array [q, q]
+
+    Returns
+    -------
+    mean_e : Array [2]
+    cov_e : Array [2, 2]
+    """
+    from .policies import _sin_core  # costs sit beside policies; the sine moments are written once there
+
+    k = len(angles)
+    A = np.repeat(np.eye(k), 2, axis=0)                          # v = A th + [0, pi/2, 0, pi/2, ...]
+    offset = np.tile([0.0, np.pi / 2], k)
+    mean_v = A @ mean[angles] + offset
+    cov_v = A @ cov[np.ix_(angles, angles)] @ A.T
+    M_t, S_t, gain = _sin_core(mean_v, cov_v, jnp.ones(2 * k, dtype=cov.dtype))
+    C_t = (cov[:, angles] @ A.T) * gain[None, :]                 # cov(x_tr, t) [q, 2k]
+    mean_e = G_x @ mean + G_t @ M_t + g
+    cross = G_x @ C_t @ G_t.T
+    cov_e = G_x @ cov @ G_x.T + G_t @ S_t @ G_t.T + cross + cross.T
+    return mean_e, 0.5 * (cov_e + cov_e.T)
+
+
+class TipTrackingCost:
+    r"""Saturating cost of the exact Euclidean tip-to-reference-point distance, on the augmented state.
+
+    .. math:: c(x^{tr}) = 1 - \exp\left(-\frac{\lVert p_{tip}(x) - p_{ref}(x^r)\rVert^2}{2\sigma_c^2}\right),
+              \quad p_{tip} = \Big(x + \sum_i l_i \sin\theta_i,\ \sum_i l_i\cos\theta_i\Big),
+              \quad p_{ref} = \Big(c^T C_r x^r,\ \sum_i l_i\Big).
+
+    Near upright its argument is the squared tip x-error :math:`(c^T(x - C_r x^r))^2` of the quadratic-form
+    :func:`tracking_cost`; unlike that approximation it cannot be lowered by letting a link fall (the
+    approximation scores a pole lying at :math:`\theta = \pi/2` with the cart 0.94 m short of the
+    reference as perfect tracking). ``expected`` uses the trigonometric augmentation of
+    :func:`tip_error_moments`.
+
+    Parameters
+    ----------
+    tracking_output : array_like [n]
+        ``c`` of the plant: 1 at the cart position, the link lengths at the link angles, 0 elsewhere.
+    C_r : array_like [n, p*Hr]
+        Preview output map from ``reference.augment(Hr)``.
+    sigma_c : float
+        Width in m.
+    """
+
+    kind: ClassVar[str] = "tip"
+
+    def __init__(self, tracking_output: object, C_r: object, sigma_c: float = 0.25) -> None:
+        c = as_vector("tracking_output", tracking_output)
+        n = c.size
+        C_r = as_array("C_r", C_r, (n, None))
+        self.sigma_c = _check_sigma_c(sigma_c)
+        self.c, self.C_r = c, C_r
+        self.angles = np.arange(2, n, 2)
+        if n < 4 or n % 2 or c[0] != 1.0 or np.any(c[1::2] != 0) or np.any(c[self.angles] <= 0):
+            raise ValueError("tracking_output must be [1, 0, l_1, 0, l_2, 0, ...] (cart position, then link "
+                             f"angles with positive lengths), got {c}")
+        self.lengths = c[self.angles]
+        q = n + C_r.shape[1]
+        self.G_x = np.zeros((2, q))
+        self.G_x[0, 0] = 1.0
+        self.G_x[0, n:] = -(c @ C_r)
+        self.G_t = np.zeros((2, 2 * len(self.angles)))
+        self.G_t[0, 0::2] = self.lengths
+        self.G_t[1, 1::2] = self.lengths
+        self.g = np.array([0.0, -self.lengths.sum()])
+        self.W = np.eye(2) / self.sigma_c**2
+
+    @classmethod
+    def for_plant(cls, plant: Any, C_r: object, sigma_c: float = 0.25) -> TipTrackingCost:
+        """The tip cost of ``plant`` (uses ``plant.tracking_output``)."""
+        return cls(plant.tracking_output, C_r, sigma_c)
+
+    @property
+    def dim(self) -> int:
+        """Augmented-state dimension ``q``."""
+        return self.G_x.shape[1]
+
+    @property
+    def cache_key(self) -> tuple:
+        """Identifies the constants baked into compiled propagations."""
+        return (self.kind, self.c.tobytes(), self.C_r.tobytes(), self.sigma_c)
+
+    def jax_expected(self, mean: Array, cov: Array) -> Array:
+        """Pure ``E[c(x_tr)]`` for ``x_tr ~ N(mean [q], cov [q, q])``; call under ``jax.enable_x64``."""
+        mean_e, cov_e = tip_error_moments(jnp.asarray(self.G_x), jnp.asarray(self.G_t), jnp.asarray(self.g),
+                                          self.angles, mean, cov)
+        return saturating_expected(jnp.asarray(self.W), jnp.zeros(2, cov.dtype), mean_e, cov_e)
+
+    def __call__(self, x_tr: object) -> float:
+        """Exact cost of one augmented state ``x_tr`` [q]."""
+        x = as_vector("x_tr", x_tr, self.dim)
+        t = np.column_stack([np.sin(x[self.angles]), np.cos(x[self.angles])]).ravel()
+        e = self.G_x @ x + self.G_t @ t + self.g
+        return float(-np.expm1(-0.5 * e @ self.W @ e))
+
+    def expected(self, mean: object, cov: object) -> float:
+        """Expected cost under ``N(mean, cov)`` (trigonometric augmentation, see :func:`tip_error_moments`)."""
+        mu = as_vector("mean", mean, self.dim)
+        s = as_psd("cov", cov, self.dim)
+        with jax.enable_x64(True):
+            return float(self.jax_expected(jnp.asarray(mu), jnp.asarray(s)))
+
+    def __repr__(self) -> str:
+        return f"TipTrackingCost(dim={self.dim}, links={len(self.angles)}, sigma_c={self.sigma_c})"

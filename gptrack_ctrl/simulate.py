@@ -4,9 +4,12 @@ A controller is anything with ``ctrl(x [n], preview [Hr, p]) -> u [m]`` and an `
 :class:`~gptrack_ctrl.lq.LQTracker`, :class:`~gptrack_ctrl.regulator.LearnedTracker`, or
 :class:`ZeroController` (the "do nothing" baseline).
 
-The stage cost is a function of ``[x; r_k]`` (state and current reference sample). The default is the
-saturating tracking cost of DESIGN §4 with ``sigma_c = 0.25``:
-``c = 1 - exp(-(c_tip @ (x - S r_k))^2 / (2 sigma_c^2))``, the quantity the learned controller optimises.
+The stage cost is a function of ``[x; r_k]`` (state and current reference sample). The default,
+:class:`TipCost`, is the saturating cost of the exact Euclidean distance ``d`` from the tracked tip to the
+reference point (the tip position of the upright plant at state ``S r_k``; Hall et al. 2011, Fig. 6):
+``c = 1 - exp(-d^2 / (2 sigma_c^2))`` with ``sigma_c = 0.25``. Near upright ``d`` is the tip x-error
+``c_tip @ (x - S r_k)`` that the learned controller's quadratic-form cost uses (DESIGN §4); unlike that
+approximation, a fallen pole is far from the reference point.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ._checks import as_array, as_vector, check_rng, positive_int
-from .costs import tracking_cost
 from .plants import Plant
 from .reference import LinearReference, cart_position_map
 
@@ -95,10 +97,43 @@ class Trajectory:
         return self.dt * np.arange(self.T + 1)
 
 
+class TipCost:
+    """Saturating cost of the Euclidean distance from the tracked tip to the reference point.
+
+    Parameters
+    ----------
+    plant : Plant
+    S : array_like [n, p]
+        Reference-to-state map; the reference point is ``plant.tip(S r_k)`` with the links upright.
+    sigma_c : float
+        Width in m.
+    """
+
+    def __init__(self, plant: Plant, S: object, sigma_c: float = 0.25) -> None:
+        if not (np.isfinite(sigma_c) and sigma_c > 0):
+            raise ValueError(f"sigma_c must be positive, got {sigma_c}")
+        self.plant, self.sigma_c = plant, float(sigma_c)
+        self.S = as_array("S", S, (plant.n, None))
+        self.p = self.S.shape[1]
+        self._ref_x = plant.tracking_output @ self.S      # tip x of the upright plant at state S r
+        self._ref_y = float(plant.tip(np.zeros(plant.n))[1])
+
+    def distance(self, x_r: object) -> float:
+        """Tip-to-reference-point distance for ``x_r = [x; r_k]`` [n + p]."""
+        x_r = as_vector("x_r", x_r, self.plant.n + self.p)
+        tip = self.plant.tip(x_r[: self.plant.n])
+        return float(np.hypot(tip[0] - self._ref_x @ x_r[self.plant.n:], tip[1] - self._ref_y))
+
+    def __call__(self, x_r: object) -> float:
+        return float(-np.expm1(-0.5 * (self.distance(x_r) / self.sigma_c) ** 2))
+
+    def __repr__(self) -> str:
+        return f"TipCost({type(self.plant).__name__}, sigma_c={self.sigma_c})"
+
+
 def default_cost(plant: Plant, S: np.ndarray, sigma_c: float = 0.25) -> StageCost:
-    """Saturating tip-tracking stage cost on ``[x; r_k]`` (DESIGN §4), ``W = Q_tr / sigma_c^2``."""
-    c = plant.tracking_output
-    return tracking_cost(np.outer(c, c), S, sigma_c=sigma_c)
+    """The default evaluation cost on ``[x; r_k]``: :class:`TipCost` with ``sigma_c = 0.25``."""
+    return TipCost(plant, S, sigma_c)
 
 
 def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: object,

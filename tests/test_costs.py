@@ -265,3 +265,79 @@ def test_bad_inputs_raise() -> None:
         tracking_cost(Q, np.ones((3, 3)))
     with pytest.raises(ValueError, match="Q must be positive semi-definite"):
         quadratic_tracking_cost(-Q, C_r)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# exact tip-distance cost
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _tip_setup(double=False):
+    from gptrack_ctrl.plants import CartPole, DoubleCartPole
+    from gptrack_ctrl.reference import LinearReference, cart_position_map
+
+    plant = DoubleCartPole() if double else CartPole()
+    ref = LinearReference.first_order(0.98, 0.6, cart_position_map(plant.n))
+    C_r = ref.augment(2).C_r
+    return plant, C_r
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_tip_cost_value_is_the_euclidean_tip_cost(double):
+    from gptrack_ctrl.costs import TipTrackingCost
+    from gptrack_ctrl.simulate import TipCost
+
+    plant, C_r = _tip_setup(double)
+    cost = TipTrackingCost.for_plant(plant, C_r)
+    exact = TipCost(plant, C_r[:, :1])
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x_tr = rng.normal(size=cost.dim)
+        assert cost(x_tr) == pytest.approx(exact(x_tr[: plant.n + 1]), abs=1e-12)
+    assert cost.expected(x_tr, np.zeros((cost.dim, cost.dim))) == pytest.approx(cost(x_tr), abs=1e-12)
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_tip_error_moments_against_monte_carlo(double):
+    import jax
+    import jax.numpy as jnp
+
+    from gptrack_ctrl.costs import TipTrackingCost, tip_error_moments
+
+    plant, C_r = _tip_setup(double)
+    cost = TipTrackingCost.for_plant(plant, C_r)
+    rng = np.random.default_rng(1)
+    q = cost.dim
+    mean = 0.3 * rng.normal(size=q)
+    L = 0.4 * rng.normal(size=(q, q))
+    cov = L @ L.T + 0.05 * np.eye(q)
+    with jax.enable_x64(True):
+        m_e, S_e = (np.asarray(a) for a in tip_error_moments(jnp.asarray(cost.G_x), jnp.asarray(cost.G_t),
+                                                             jnp.asarray(cost.g), cost.angles,
+                                                             jnp.asarray(mean), jnp.asarray(cov)))
+    xs = rng.multivariate_normal(mean, cov, 400_000)
+    t = np.stack([f(xs[:, a]) for a in cost.angles for f in (np.sin, np.cos)], axis=1)
+    e = xs @ cost.G_x.T + t @ cost.G_t.T + cost.g
+    se = e.std(0) / np.sqrt(len(e))
+    np.testing.assert_array_less(np.abs(e.mean(0) - m_e), 5 * se)
+    np.testing.assert_allclose(np.cov(e.T), S_e, rtol=0.02, atol=2e-3)
+    # the expected cost itself assumes e Gaussian: close to Monte Carlo for a moderate spread
+    small = 0.05 * cov
+    xs = rng.multivariate_normal(mean, small, 200_000)
+    mc = np.mean([cost(x) for x in xs[:20_000]])
+    assert cost.expected(mean, small) == pytest.approx(mc, abs=0.01)
+
+
+def test_tip_cost_rejects_a_fallen_pole_that_the_quadratic_form_accepts():
+    from gptrack_ctrl.costs import TipTrackingCost
+
+    plant, C_r = _tip_setup()
+    tip = TipTrackingCost.for_plant(plant, C_r)
+    quad = tracking_cost(np.outer(plant.tracking_output, plant.tracking_output), C_r)
+    fallen = np.array([0.0, 0.0, np.pi / 2, 0.0, plant.l * np.pi / 2, 0.0])
+    assert quad(fallen) == pytest.approx(0.0, abs=1e-12)
+    assert tip(fallen) > 0.95
+    with pytest.raises(ValueError, match="tracking_output"):
+        TipTrackingCost([1.0, 0.0, 0.0], np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="sigma_c"):
+        TipTrackingCost.for_plant(plant, C_r, sigma_c=0.0)

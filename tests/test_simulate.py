@@ -5,7 +5,7 @@ import pytest
 
 from gptrack_ctrl.plants import CartPole
 from gptrack_ctrl.reference import LinearReference, cart_position_map
-from gptrack_ctrl.simulate import ZeroController, evaluate, simulate, tracking_error
+from gptrack_ctrl.simulate import TipCost, ZeroController, evaluate, simulate, tracking_error
 
 
 class PreviewEcho:
@@ -62,9 +62,21 @@ def test_preview_window_clipping_and_cost(setup):
     for k, seen in enumerate(ctrl.seen):
         np.testing.assert_array_equal(seen, r[k:k + Hr])
     assert np.all(np.abs(traj.u) <= plant.u_max) and np.any(np.abs(traj.u) == plant.u_max)
-    err = tracking_error(traj, plant)
-    np.testing.assert_allclose(traj.cost, 1 - np.exp(-0.5 * err**2 / 0.25**2), atol=1e-12)
+    tip = plant.tip(traj.x[:-1])
+    d2 = (tip[:, 0] - traj.r[:, 0]) ** 2 + (tip[:, 1] - plant.l) ** 2
+    np.testing.assert_allclose(traj.cost, 1 - np.exp(-0.5 * d2 / 0.25**2), atol=1e-12)
     assert traj.average_cost == pytest.approx(traj.cost.mean())
+    err = tracking_error(traj, plant)  # the linearised tip x-error
+    np.testing.assert_allclose(err, traj.x[:-1, 0] + plant.l * traj.x[:-1, 2] - traj.r[:, 0], atol=1e-12)
+
+
+def test_tip_cost_penalises_fallen_pole_unlike_the_linearised_cost(setup):
+    plant, _ = setup
+    cost = TipCost(plant, cart_position_map(4))
+    fallen = np.array([0.0, 0.0, np.pi / 2, 0.0, plant.l * np.pi / 2])  # linearised tip error is zero
+    assert cost(fallen) > 0.95  # tip 0.69 m from the reference point
+    assert cost(np.array([0.3, 0.0, 0.0, 0.0, 0.3])) == 0.0
+    assert cost(np.array([0.25, 0.0, 0.0, 0.0, 0.0])) == pytest.approx(1 - np.exp(-0.5))
 
 
 def test_evaluate_same_conditions_for_every_controller(setup):

@@ -1,0 +1,160 @@
+r"""GP dynamics model: training pairs from rollouts, ``(x_k, u_k) -> x_{k+1} - x_k``.
+
+The model is :math:`x_{k+1} = x_k + \Delta(x_k, u_k) + w_k` with one GP per state (output ``a`` of the
+:class:`~gptrack_ctrl.gp.GPModel`) and the GP noise variances as the dynamics noise ``w_k``
+(``noise_var``). The propagation (``propagate.py``) uses :attr:`DynamicsModel.factors` with
+:func:`gptrack_ctrl.gp.moments` on the joint Gaussian of ``(x, u)`` and then forms ``x' = x + Delta``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ._checks import as_array
+from .gp import DEFAULT_BUCKET, GPFactors, GPModel, _load_npz, _save_npz
+
+__all__ = ["DynamicsModel", "training_pairs"]
+
+
+def _as_list(name: str, value: object) -> list[object]:
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        return [value]
+    if isinstance(value, Sequence) or isinstance(value, np.ndarray):
+        return list(value)
+    raise TypeError(f"{name} must be a list of arrays (one per rollout) or a single 2-D array")
+
+
+def training_pairs(states_list: object, inputs_list: object) -> tuple[np.ndarray, np.ndarray]:
+    """Stack rollouts into GP training pairs.
+
+    Parameters
+    ----------
+    states_list : list of array_like [T_i + 1, n] (or one array)
+        State sequences ``x_0 .. x_T`` of each rollout.
+    inputs_list : list of array_like [T_i, m] (or one array)
+        Input sequences ``u_0 .. u_{T-1}`` (a 1-D array is taken as ``m = 1``).
+
+    Returns
+    -------
+    X : ndarray [sum T_i, n + m]
+        ``(x_k, u_k)``.
+    Y : ndarray [sum T_i, n]
+        ``x_{k+1} - x_k``.
+    """
+    states = _as_list("states_list", states_list)
+    inputs = _as_list("inputs_list", inputs_list)
+    if len(states) != len(inputs) or not states:
+        raise ValueError(f"states_list and inputs_list need the same, non-zero number of rollouts, got "
+                         f"{len(states)} and {len(inputs)}")
+    Xs, Ys = [], []
+    n = m = None
+    for i, (xs, us) in enumerate(zip(states, inputs)):
+        xs = as_array(f"states_list[{i}]", xs, (None, n))
+        us = np.asarray(us, dtype=float)
+        us = us[:, None] if us.ndim == 1 else us
+        us = as_array(f"inputs_list[{i}]", us, (xs.shape[0] - 1, m))
+        n, m = xs.shape[1], us.shape[1]
+        Xs.append(np.column_stack([xs[:-1], us]))
+        Ys.append(xs[1:] - xs[:-1])
+    return np.concatenate(Xs), np.concatenate(Ys)
+
+
+class DynamicsModel:
+    """GP model of the one-step state change of a plant with ``n`` states and ``m`` inputs.
+
+    Parameters
+    ----------
+    gp : GPModel
+        Trained on inputs ``(x, u)`` [n + m] and targets ``x' - x`` [n].
+    n, m : int
+        State and input dimensions (``gp.D == n + m``, ``gp.E == n``).
+
+    Attributes
+    ----------
+    n, m : int
+    gp : GPModel
+    noise_var : ndarray [n]
+        Dynamics noise variance of ``x'`` per state (the GP noise variances).
+    """
+
+    def __init__(self, gp: GPModel, n: int, m: int) -> None:
+        if not isinstance(gp, GPModel):
+            raise TypeError(f"gp must be a GPModel, got {type(gp).__name__}")
+        if gp.E != n or gp.D != n + m:
+            raise ValueError(f"gp must map [n + m] = {n + m} inputs to [n] = {n} outputs, got D={gp.D}, "
+                             f"E={gp.E}")
+        self.gp, self.n, self.m = gp, int(n), int(m)
+
+    @classmethod
+    def fit(cls, states_list: object, inputs_list: object, *, restarts: int = 2,
+            rng: np.random.Generator | None = None, maxiter: int = 300, verbose: bool = False,
+            bucket: int = DEFAULT_BUCKET, init: DynamicsModel | None = None) -> DynamicsModel:
+        """Build the training pairs of the rollouts and train the GP (see :meth:`GPModel.fit`).
+
+        Parameters
+        ----------
+        states_list : list of array_like [T_i + 1, n]
+        inputs_list : list of array_like [T_i, m]
+        restarts, rng, maxiter, verbose, bucket
+            Passed to :meth:`GPModel.fit`.
+        init : DynamicsModel, optional
+            Warm start from a previous model's hyperparameters.
+        """
+        X, Y = training_pairs(states_list, inputs_list)
+        n = Y.shape[1]
+        gp = GPModel.fit(X, Y, restarts=restarts, rng=rng, maxiter=maxiter, verbose=verbose, bucket=bucket,
+                         init=None if init is None else init.gp)
+        return cls(gp, n, X.shape[1] - n)
+
+    from_rollouts = fit
+
+    @property
+    def noise_var(self) -> np.ndarray:
+        """Dynamics noise variances [n] (GP noise variances)."""
+        return self.gp.noise_var
+
+    @property
+    def factors(self) -> GPFactors:
+        """Padded :class:`~gptrack_ctrl.gp.GPFactors` for :func:`gptrack_ctrl.gp.moments`."""
+        return self.gp.factors
+
+    def predict(self, x: object, u: object) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted next state for deterministic ``(x, u)``.
+
+        Parameters
+        ----------
+        x : array_like [n] or [N*, n]
+        u : array_like [m] or [N*, m]
+
+        Returns
+        -------
+        mean : ndarray, like ``x``
+            ``x + E[Delta]``.
+        var : ndarray, like ``x``
+            Latent variance of ``Delta`` plus the dynamics noise variance.
+        """
+        single = np.ndim(x) == 1
+        x = as_array("x", np.atleast_2d(np.asarray(x, dtype=float)), (None, self.n))
+        u = as_array("u", np.atleast_2d(np.asarray(u, dtype=float)), (x.shape[0], self.m))
+        mu, var = self.gp.predict(np.column_stack([x, u]))
+        mean, var = x + mu, var + self.noise_var
+        return (mean[0], var[0]) if single else (mean, var)
+
+    def save(self, path: str | Path) -> Path:
+        """Write to ``path`` (``.npz`` + JSON metadata, no pickle)."""
+        meta = {**self.gp._meta(), "class": "DynamicsModel", "n": self.n, "m": self.m}
+        return _save_npz(path, self.gp._arrays(), meta)
+
+    @classmethod
+    def load(cls, path: str | Path) -> DynamicsModel:
+        """Read a model written by :meth:`save`."""
+        data, meta = _load_npz(path)
+        if meta.get("class") != "DynamicsModel":
+            raise ValueError(f"{path} holds a {meta.get('class')!r}, not a DynamicsModel")
+        return cls(GPModel._from_arrays(data, meta), int(meta["n"]), int(meta["m"]))
+
+    def __repr__(self) -> str:
+        return f"DynamicsModel(n={self.n}, m={self.m}, N={self.gp.N})"

@@ -1,0 +1,124 @@
+"""Policy improvement: L-BFGS-B on the analytic expected H-step cost and its exact gradient, with restarts."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+from tqdm.auto import tqdm
+
+from ._checks import check_rng, positive_int
+from .propagate import Policy, StageCost, long_term_cost
+from .reference import LinearReference
+
+
+class PolicyOptimizationWarning(RuntimeWarning):
+    """The optimiser failed or hit non-finite values; the best policy seen so far is kept."""
+
+
+@dataclass
+class OptimizationResult:
+    """Outcome of :func:`optimize_policy`.
+
+    Attributes
+    ----------
+    policy : LinearPolicy or QuadraticPolicy
+        Best policy found (the initial one if nothing improved on it).
+    value : float
+        Its expected H-step cost.
+    initial_value : float
+        Expected cost of the initial policy.
+    runs : list of dict
+        Per start: ``start`` value, final ``value``, ``nit``, ``message``, ``success``.
+    seconds : float
+        Wall time.
+    """
+
+    policy: Policy
+    value: float
+    initial_value: float
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+                    mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
+                    restart_scale: float = 0.3, rng: np.random.Generator | None = None,
+                    progress: bool = False) -> OptimizationResult:
+    """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
+
+    The first run starts from ``policy``; each restart starts from the best parameters so far perturbed by
+    ``restart_scale * (|theta| + 0.1) * N(0, 1)`` (``rng`` required when ``restarts > 0``). The lowest cost
+    over all runs wins. A run that fails (non-finite values, optimiser error) is reported with a
+    :class:`PolicyOptimizationWarning`, never returned as a result.
+
+    Parameters
+    ----------
+    policy : LinearPolicy or QuadraticPolicy
+        Initial policy (warm start).
+    model, reference, cost, mean0, cov0, H
+        As for :func:`~gptrack_ctrl.propagate.long_term_cost`.
+    maxiter : int
+        L-BFGS-B iterations per run.
+    restarts : int
+        Extra runs from perturbed starts.
+    restart_scale : float
+        Relative size of the restart perturbation.
+    rng : numpy.random.Generator, optional
+        Needed when ``restarts > 0``.
+    progress : bool
+        Show a progress bar over function evaluations.
+
+    Returns
+    -------
+    OptimizationResult
+    """
+    maxiter = positive_int("maxiter", maxiter)
+    restarts = positive_int("restarts", restarts, minimum=0)
+    if restarts and rng is None:
+        raise ValueError("rng (a numpy.random.Generator) is required when restarts > 0")
+    if rng is not None:
+        check_rng("rng", rng)
+    t0 = time.perf_counter()
+    theta0 = policy.params
+    initial = long_term_cost(policy, model, reference, cost, mean0, cov0, H)
+    best_theta, best_value = theta0.copy(), initial
+    bar = tqdm(desc="policy search", unit="eval", disable=not progress, leave=False)
+    fail_value = float(H) + 1.0  # the saturating cost is at most 1 per step
+
+    def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        nonlocal best_theta, best_value
+        bar.update()
+        try:
+            value, grad = long_term_cost(policy.with_params(theta), model, reference, cost, mean0, cov0, H,
+                                         grad=True)
+        except FloatingPointError:
+            return fail_value, np.zeros_like(theta)
+        if value < best_value:
+            best_theta, best_value = theta.copy(), value
+        bar.set_postfix(best=f"{best_value:.4f}")
+        return value, grad
+
+    runs = []
+    for run in range(restarts + 1):
+        start = theta0 if run == 0 else best_theta + restart_scale * (np.abs(best_theta) + 0.1) * \
+            rng.standard_normal(theta0.shape)
+        try:
+            res = scipy.optimize.minimize(fun, start, jac=True, method="L-BFGS-B",
+                                          options={"maxiter": maxiter})
+            runs.append({"start": run, "value": float(res.fun), "nit": int(res.nit),
+                         "message": str(res.message), "success": bool(res.success)})
+            if not np.isfinite(res.fun) or res.fun >= fail_value:
+                warnings.warn(f"policy search run {run} ended in a non-finite region: {res.message}",
+                              PolicyOptimizationWarning, stacklevel=2)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            runs.append({"start": run, "value": float("nan"), "nit": 0, "message": repr(exc), "success": False})
+            warnings.warn(f"policy search run {run} failed: {exc!r}; keeping the best policy so far",
+                          PolicyOptimizationWarning, stacklevel=2)
+    bar.close()
+    return OptimizationResult(policy.with_params(best_theta), float(best_value), float(initial), runs,
+                              time.perf_counter() - t0)

@@ -1,0 +1,254 @@
+r"""Belief propagation over the augmented state and the H-step expected cost with its exact gradient.
+
+One step maps :math:`p(x^{tr}_k) = N(\mu, \Sigma)`, :math:`x^{tr} = [x; x^r]`, to :math:`p(x^{tr}_{k+1})`
+(Hall et al. 2011, Sec. III-B):
+
+1. policy moments: :math:`p(u_k)` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`;
+2. GP moment matching at the Gaussian input :math:`(x_k, u_k)`: :math:`\Delta_k = x_{k+1} - x_k` with
+   :math:`V = \operatorname{cov}((x, u))^{-1} \operatorname{cov}((x, u), \Delta)`;
+   :math:`x_{k+1} = x_k + \Delta_k + w_k`, :math:`w_k \sim N(0, \operatorname{diag}(\sigma_n^2))`;
+3. Kalman predict of the preview state :math:`x^r_{k+1} = A_r x^r_k + B_r n_k`;
+4. cross-covariances by conditional independence: :math:`\Delta \perp x^r \mid (x, u)` gives
+   :math:`\operatorname{cov}(x^r, \Delta) = \operatorname{cov}(x^r, (x, u))\,V`, hence
+   :math:`\operatorname{cov}(x_{k+1}, x^r_{k+1}) = (\Sigma_{x r} + V^T \operatorname{cov}((x,u), x^r))A_r^T`
+   (the new reference noise is independent of everything).
+
+The objective is :math:`V(\psi) = \sum_{k=1}^{H} E[c(x^{tr}_k)]`. Its gradient with respect to the flat policy
+parameters comes from JAX reverse mode through a ``lax.scan`` over the H steps with a ``jax.checkpoint`` on
+each step; one compiled function serves every call with the same shapes (policy structure, H, state and
+preview sizes, padded GP size).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import as_psd, as_vector, positive_int
+from .costs import SaturatingCost
+from .gp import GPFactors, GPModel
+from .gp import moments as gp_moments
+from .policies import LinearPolicy, QuadraticPolicy
+from .reference import LinearReference
+
+Policy = LinearPolicy | QuadraticPolicy
+
+
+class Belief(NamedTuple):
+    """Gaussian belief ``N(mean [q], cov [q, q])`` over the augmented state."""
+
+    mean: jax.Array
+    cov: jax.Array
+
+
+class Problem(NamedTuple):
+    """The non-differentiated data of one propagation: GP factors and the preview model."""
+
+    factors: GPFactors
+    A_r: jax.Array
+    B_r: jax.Array
+
+
+class StageCost(Protocol):
+    """What the propagation needs of a cost: its dimension, a pure expectation and a compile key."""
+
+    dim: int
+    cache_key: tuple
+
+    def jax_expected(self, mean: jax.Array, cov: jax.Array) -> jax.Array: ...
+
+
+def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, problem: Problem,
+                   n: int) -> Belief:
+    """One step ``p(x_tr_k) -> p(x_tr_{k+1})`` (pure JAX; see the module docstring).
+
+    Parameters
+    ----------
+    policy_moments : callable
+        ``(theta, mean, cov) -> (M [m], S [m, m], C [q, m])``, e.g. ``policy.jax_moments``.
+    theta : jax.Array
+        Flat policy parameters.
+    belief : Belief
+        ``p(x_tr_k)``.
+    problem : Problem
+    n : int
+        Plant state dimension (the first ``n`` entries of ``x_tr``).
+
+    Returns
+    -------
+    Belief
+        ``p(x_tr_{k+1})``.
+    """
+    mu, Sigma = belief
+    Mu, Su, Cu = policy_moments(theta, mu, Sigma)                       # u moments, C = cov(x_tr, u)
+    # joint of the GP input (x, u) and its covariance with the whole augmented state
+    cov_tr_in = jnp.concatenate([Sigma[:, :n], Cu], axis=1)             # cov(x_tr, (x, u))   [q, D]
+    m_in = jnp.concatenate([mu[:n], Mu])
+    s_in = jnp.concatenate([cov_tr_in[:n], jnp.concatenate([Cu[:n].T, Su], axis=1)], axis=0)
+    M_d, S_d, V = gp_moments(problem.factors, m_in, s_in)               # V = inv(s_in) cov((x,u), Delta)
+    cov_tr_d = cov_tr_in @ V                                            # cov(x_tr, Delta)    [q, n]
+    # x' = x + Delta + w
+    mean_x = mu[:n] + M_d
+    cov_x = Sigma[:n, :n] + S_d + cov_tr_d[:n] + cov_tr_d[:n].T + jnp.diag(problem.factors.noise_var)
+    # x_r' = A_r x_r + B_r n (Kalman predict), and cov(x', x_r') by conditional independence
+    A_r, B_r = problem.A_r, problem.B_r
+    mean_r = A_r @ mu[n:]
+    cov_r = A_r @ Sigma[n:, n:] @ A_r.T + B_r @ B_r.T
+    cov_x_r = (Sigma[:n, n:] + cov_tr_d[n:].T) @ A_r.T                  # cov(x', x_r')
+    mean = jnp.concatenate([mean_x, mean_r])
+    cov = jnp.concatenate([jnp.concatenate([cov_x, cov_x_r], axis=1),
+                           jnp.concatenate([cov_x_r.T, cov_r], axis=1)], axis=0)
+    return Belief(mean, 0.5 * (cov + cov.T))
+
+
+def _rollout(policy_moments: Callable, expected_cost: Callable, n: int, H: int, theta: jax.Array,
+             belief0: Belief, problem: Problem) -> tuple[jax.Array, Belief]:
+    """Expected stage costs [H] and the beliefs [H] after each step."""
+
+    @jax.checkpoint
+    def body(belief: Belief, _: None) -> tuple[Belief, tuple[jax.Array, Belief]]:
+        nxt = propagate_step(policy_moments, theta, belief, problem, n)
+        return nxt, (expected_cost(nxt.mean, nxt.cov), nxt)
+
+    _, (costs, beliefs) = jax.lax.scan(body, belief0, None, length=H)
+    return costs, beliefs
+
+
+_COMPILED: dict[tuple, Any] = {}
+
+
+def _compiled(policy: Policy, cost: StageCost, n: int, H: int, kind: str) -> Any:
+    """One jitted function per (policy structure, cost, n, H, kind); data shapes pick XLA's cache entry."""
+    key = (type(policy).__name__, policy.q, policy.m, tuple(np.asarray(policy.u_max).ravel()), cost.cache_key,
+           n, H, kind)
+    if key not in _COMPILED:
+        moments, expected = policy.jax_moments, cost.jax_expected
+
+        def total(theta: jax.Array, belief0: Belief, problem: Problem) -> jax.Array:
+            return jnp.sum(_rollout(moments, expected, n, H, theta, belief0, problem)[0])
+
+        if kind == "value_and_grad":
+            fn = jax.jit(jax.value_and_grad(total))
+        elif kind == "value":
+            fn = jax.jit(total)
+        else:  # "trajectory"
+            fn = jax.jit(lambda theta, b0, pb: _rollout(moments, expected, n, H, theta, b0, pb))
+        _COMPILED[key] = fn
+    return _COMPILED[key]
+
+
+def _problem(model: Any, reference: LinearReference, Hr: int) -> Problem:
+    gp: GPModel = getattr(model, "gp", model)
+    A_r, B_r, _ = reference.augment(Hr)
+    return Problem(gp.factors, jnp.asarray(A_r), jnp.asarray(B_r))
+
+
+def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+           mean0: object, cov0: object, H: int) -> tuple[int, int, np.ndarray, np.ndarray, int]:
+    if not isinstance(policy, (LinearPolicy, QuadraticPolicy)):
+        raise TypeError(f"policy must be a LinearPolicy or QuadraticPolicy, got {type(policy).__name__}")
+    if not all(hasattr(cost, a) for a in ("jax_expected", "cache_key", "dim")):
+        raise TypeError("cost must be a stage cost on the augmented state with an analytic expectation "
+                        f"(SaturatingCost, TipTrackingCost, ...), got {type(cost).__name__}")
+    gp: GPModel = getattr(model, "gp", model)
+    if not isinstance(gp, GPModel):
+        raise TypeError(f"model must be a DynamicsModel or GPModel, got {type(model).__name__}")
+    n = gp.E
+    if gp.D != n + policy.m:
+        raise ValueError(f"the GP maps (x, u) of size {gp.D} to {gp.E} outputs, but the policy has m = "
+                         f"{policy.m}: expected D = n + m = {n + policy.m}")
+    if reference.n != n:
+        raise ValueError(f"reference.S maps to {reference.n} states, the model has n = {n}")
+    q = policy.q
+    if (q - n) % reference.p or q <= n:
+        raise ValueError(f"policy.q = {q} is not n + p*Hr for n = {n}, p = {reference.p}")
+    Hr = (q - n) // reference.p
+    if cost.dim != q:
+        raise ValueError(f"cost acts on {cost.dim} variables, the augmented state has q = {q}")
+    mean0 = as_vector("mean0", mean0, q)
+    cov0 = as_psd("cov0", cov0, q)
+    return n, Hr, mean0, cov0, positive_int("H", H)
+
+
+def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+                   mean0: object, cov0: object, H: int, grad: bool = False) -> float | tuple[float, np.ndarray]:
+    r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)]` of a policy under the GP model.
+
+    Parameters
+    ----------
+    policy : LinearPolicy or QuadraticPolicy
+        On the augmented state of dimension ``q = n + p*Hr``.
+    model : DynamicsModel or GPModel
+        GP dynamics model of ``x_{k+1} - x_k`` given ``(x_k, u_k)``.
+    reference : LinearReference
+    cost : SaturatingCost or TipTrackingCost
+        Stage cost on the augmented state with an analytic expectation, e.g.
+        :func:`gptrack_ctrl.costs.tracking_cost` (the paper's) or :class:`~gptrack_ctrl.costs.TipTrackingCost`.
+    mean0 : array_like [q]
+    cov0 : array_like [q, q]
+        Initial belief over ``x_tr``.
+    H : int
+        Prediction horizon in steps.
+    grad : bool
+        Also return the exact gradient with respect to ``policy.params``.
+
+    Returns
+    -------
+    float, or (float, ndarray [len(policy.params)])
+    """
+    n, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
+    with jax.enable_x64(True):
+        problem = _problem(model, reference, Hr)
+        belief0 = Belief(jnp.asarray(mean0), jnp.asarray(cov0))
+        theta = jnp.asarray(policy.params)
+        if grad:
+            value, g = _compiled(policy, cost, n, H, "value_and_grad")(theta, belief0, problem)
+            value, g = float(value), np.asarray(g, dtype=float)
+        else:
+            value = float(_compiled(policy, cost, n, H, "value")(theta, belief0, problem))
+    if not np.isfinite(value) or (grad and not np.all(np.isfinite(g))):
+        raise FloatingPointError("long_term_cost: the propagation produced NaN/inf (GP model or policy "
+                                 "out of range)")
+    return (value, g) if grad else value
+
+
+def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+                       mean0: object, cov0: object, H: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted beliefs and expected stage costs of the H-step propagation.
+
+    Returns
+    -------
+    means : ndarray [H, q]
+    covs : ndarray [H, q, q]
+    costs : ndarray [H]
+        ``E[c(x_tr_k)]``, ``k = 1 .. H``.
+    """
+    n, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
+    with jax.enable_x64(True):
+        problem = _problem(model, reference, Hr)
+        costs, beliefs = _compiled(policy, cost, n, H, "trajectory")(
+            jnp.asarray(policy.params), Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem)
+        return np.asarray(beliefs.mean), np.asarray(beliefs.cov), np.asarray(costs)
+
+
+def one_step(policy: Policy, model: Any, reference: LinearReference, mean: object,
+             cov: object) -> tuple[np.ndarray, np.ndarray]:
+    """One propagation step ``p(x_tr) -> p(x_tr')`` as numpy arrays (for inspection and tests).
+
+    Returns
+    -------
+    mean_next : ndarray [q]
+    cov_next : ndarray [q, q]
+    """
+    q = policy.q
+    cost = SaturatingCost(np.zeros((q, q)))
+    n, Hr, mean, cov, _ = _check(policy, model, reference, cost, mean, cov, 1)
+    with jax.enable_x64(True):
+        problem = _problem(model, reference, Hr)
+        nxt = propagate_step(policy.jax_moments, jnp.asarray(policy.params),
+                             Belief(jnp.asarray(mean), jnp.asarray(cov)), problem, n)
+        return np.asarray(nxt.mean), np.asarray(nxt.cov)

@@ -1,0 +1,73 @@
+"""Policy search lowers the expected cost from an LQ warm start and from a random start."""
+
+import numpy as np
+import pytest
+
+from gptrack_ctrl.costs import TipTrackingCost, tracking_cost
+from gptrack_ctrl.dynamics import DynamicsModel
+from gptrack_ctrl.lq import design_lq_tracker
+from gptrack_ctrl.optimize import optimize_policy
+from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
+from gptrack_ctrl.propagate import long_term_cost
+from gptrack_ctrl.reference import LinearReference, cart_position_map
+
+HR, H = 1, 10
+
+
+@pytest.fixture(scope="module")
+def setup():
+    plant = CartPole()
+    ref = LinearReference.first_order(0.98, plant.l, cart_position_map(4))
+    rng = np.random.default_rng(0)
+    states, inputs = [], []
+    for _ in range(6):  # short random-input episodes from near upright
+        x = [0.1 * rng.standard_normal(4)]
+        u = rng.uniform(-5, 5, (15, 1))
+        for uk in u:
+            x.append(plant.step(x[-1], uk, rng))
+        states.append(np.array(x))
+        inputs.append(u)
+    model = DynamicsModel.fit(states, inputs, restarts=0, rng=rng)
+    mean_r, cov_r = ref.preview_moments(HR)
+    mean0, cov0 = np.r_[np.zeros(4), mean_r], np.zeros((5, 5))
+    cov0[:4, :4], cov0[4:, 4:] = 0.01 * np.eye(4), cov_r
+    return plant, ref, model, mean0, cov0
+
+
+def test_lq_warm_start_is_improved(setup):
+    plant, ref, model, mean0, cov0 = setup
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), HR, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    policy = LinearPolicy.from_lq(lq)
+    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    result = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=30, restarts=0)
+    assert result.value < result.initial_value - 1e-3
+    assert result.value == pytest.approx(long_term_cost(result.policy, model, ref, cost, mean0, cov0, H))
+    assert result.runs and result.runs[0]["nit"] > 0
+
+
+@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+def test_random_start_is_improved_and_restarts_keep_the_best(setup, kind):
+    plant, ref, model, mean0, cov0 = setup
+    rng = np.random.default_rng(1)
+    policy = LinearPolicy.random(5, 1, plant.u_max, rng, 0.1)
+    if kind == "quadratic":
+        policy = QuadraticPolicy.from_linear(policy)
+    c = plant.tracking_output
+    cost = tracking_cost(np.outer(c, c), ref.augment(HR).C_r)
+    result = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=20, restarts=1, rng=rng)
+    assert result.value < result.initial_value - 1e-2
+    assert len(result.runs) == 2
+    assert result.value <= min(r["value"] for r in result.runs) + 1e-12
+
+
+def test_bad_arguments(setup):
+    plant, ref, model, mean0, cov0 = setup
+    policy = LinearPolicy.random(5, 1, plant.u_max, np.random.default_rng(0), 0.1)
+    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    with pytest.raises(ValueError, match="rng"):
+        optimize_policy(policy, model, ref, cost, mean0, cov0, H, restarts=2)
+    with pytest.raises(ValueError, match="maxiter"):
+        optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=0)

@@ -1,0 +1,113 @@
+"""Augmented-state belief propagation: one step against Monte Carlo, exact gradient against finite differences."""
+
+import numpy as np
+import pytest
+
+from gptrack_ctrl.costs import SaturatingCost, tracking_cost
+from gptrack_ctrl.gp import GPModel
+from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
+from gptrack_ctrl.propagate import long_term_cost, one_step, predict_trajectory
+from gptrack_ctrl.reference import LinearReference
+
+N_STATE, N_INPUT, HR = 2, 1, 2
+Q_DIM = N_STATE + HR
+
+
+@pytest.fixture(scope="module")
+def problem():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1.5, 1.5, (40, N_STATE + N_INPUT))
+    Y = np.column_stack([0.3 * np.sin(2 * X[:, 0]) + 0.2 * X[:, 2], 0.4 * np.cos(X[:, 1] + X[:, 2])])
+    gp = GPModel(X, Y, lengthscales=[[0.8, 1.2, 1.0], [1.1, 0.7, 0.9]], signal_std=[0.4, 0.5],
+                 noise_std=[0.05, 0.08])
+    S = np.array([[1.0], [0.0]])
+    ref = LinearReference.first_order(0.9, 0.5, S)
+    mean = np.array([0.2, -0.3, 0.4, 0.1])
+    L = 0.25 * rng.standard_normal((Q_DIM, Q_DIM))
+    cov = L @ L.T + 0.02 * np.eye(Q_DIM)
+    return gp, ref, mean, cov
+
+
+def sample_step(gp, ref, policy, mean, cov, n_samples, rng):
+    """Monte Carlo of one step from the joint Gaussian of (x_tr, u) that the step forms."""
+    Mu, Su, Cu = policy.moments(mean, cov)
+    jm = np.concatenate([mean, Mu])
+    jc = np.block([[cov, Cu], [Cu.T, Su]])
+    z = rng.multivariate_normal(jm, jc, n_samples, method="eigh")
+    x, xr, u = z[:, :N_STATE], z[:, N_STATE:Q_DIM], z[:, Q_DIM:]
+    fm, fv = gp.predict(np.column_stack([x, u]))
+    delta = fm + np.sqrt(fv + gp.noise_std**2) * rng.standard_normal(fm.shape)
+    A_r, B_r, _ = ref.augment(HR)
+    xr_next = xr @ A_r.T + rng.standard_normal((n_samples, B_r.shape[1])) @ B_r.T
+    return np.column_stack([x + delta, xr_next])
+
+
+@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+def test_one_step_against_monte_carlo(problem, kind):
+    gp, ref, mean, cov = problem
+    rng = np.random.default_rng(1)
+    lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
+    policy = lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
+    m1, S1 = one_step(policy, gp, ref, mean, cov)
+    n = 400_000
+    samples = sample_step(gp, ref, policy, mean, cov, n, rng)
+    mc_mean, mc_cov = samples.mean(0), np.cov(samples.T)
+    se_mean = np.sqrt(np.diag(mc_cov) / n)
+    np.testing.assert_array_less(np.abs(mc_mean - m1), 5 * se_mean + 1e-4)
+    sd = np.sqrt(np.diag(mc_cov))
+    se_cov = np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n)  # std error of a sample covariance
+    np.testing.assert_array_less(np.abs(mc_cov - S1), 5 * se_cov + 1e-4)
+    # all blocks are non-trivial, in particular the state-reference cross-covariance
+    assert np.min(np.abs(S1[:N_STATE, N_STATE:])) > 10 * np.max(se_cov)
+
+
+def test_predict_trajectory_consistent_with_long_term_cost(problem):
+    gp, ref, mean, cov = problem
+    policy = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    means, covs, costs = predict_trajectory(policy, gp, ref, cost, mean, cov, 6)
+    assert means.shape == (6, Q_DIM) and covs.shape == (6, Q_DIM, Q_DIM)
+    m1, S1 = one_step(policy, gp, ref, mean, cov)
+    np.testing.assert_allclose(means[0], m1, atol=1e-12)
+    np.testing.assert_allclose(covs[0], S1, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(covs) > -1e-10)
+    assert costs[0] == pytest.approx(cost.expected(means[0], covs[0]))
+    assert long_term_cost(policy, gp, ref, cost, mean, cov, 6) == pytest.approx(costs.sum(), rel=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+def test_gradient_against_central_differences(problem, kind):
+    gp, ref, mean, cov = problem
+    rng = np.random.default_rng(2)
+    lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
+    policy = lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    H = 8
+    value, grad = long_term_cost(policy, gp, ref, cost, mean, cov, H, grad=True)
+    theta = policy.params
+    fd = np.empty_like(theta)
+    for i in range(len(theta)):
+        h = 1e-5 * max(1.0, abs(theta[i]))
+        e = np.zeros_like(theta)
+        e[i] = h
+        fd[i] = (long_term_cost(policy.with_params(theta + e), gp, ref, cost, mean, cov, H)
+                 - long_term_cost(policy.with_params(theta - e), gp, ref, cost, mean, cov, H)) / (2 * h)
+    assert value == pytest.approx(long_term_cost(policy, gp, ref, cost, mean, cov, H))
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.abs(fd).max())
+    assert np.abs(grad).max() > 1e-3
+
+
+def test_bad_inputs_raise(problem):
+    gp, ref, mean, cov = problem
+    policy = LinearPolicy(np.zeros((1, Q_DIM)), [0.0], [2.0])
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r)
+    with pytest.raises(ValueError, match=r"mean0 must have shape \[4\]"):
+        long_term_cost(policy, gp, ref, cost, mean[:3], cov, 5)
+    with pytest.raises(ValueError, match="H must be >= 1"):
+        long_term_cost(policy, gp, ref, cost, mean, cov, 0)
+    with pytest.raises(ValueError, match="cost acts on"):
+        long_term_cost(policy, gp, ref, SaturatingCost(np.eye(3)), mean, cov, 5)
+    with pytest.raises(ValueError, match="n \\+ m"):
+        long_term_cost(LinearPolicy(np.zeros((2, Q_DIM)), [0.0, 0.0], [1.0, 1.0]), gp, ref, cost, mean, cov, 5)
+    with pytest.raises(TypeError, match="model must be"):
+        long_term_cost(policy, object(), ref, cost, mean, cov, 5)
