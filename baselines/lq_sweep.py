@@ -5,8 +5,8 @@ the input weight R is swept on a log grid; every tracker is designed on the exac
 ``Q = c^T c`` (``c = plant.tracking_output``), clipped to ``u_max = 10 N``, and evaluated on the true
 nonlinear cart-pole against the same 20 first-order references of 30 s (a = 0.98, stationary std = l = 0.6,
 S = e_1), the same initial states and the same noise (common random numbers across R, Hr and law). The
-cost is the average saturating tip-tracking stage cost (sigma_c = 0.25), the quantity the learned
-controller optimises (DESIGN §4-§5).
+cost is the average saturating cost of the Euclidean tip-to-reference distance (``TipCost``,
+sigma_c = 0.25), the default of :func:`gptrack_ctrl.simulate.evaluate`.
 
 Usage::
 
@@ -18,18 +18,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from gptrack_ctrl.lq import LQSweep, tune_lq_tracker  # noqa: E402
-from gptrack_ctrl.plants import CartPole  # noqa: E402
-from gptrack_ctrl.reference import LinearReference, cart_position_map  # noqa: E402
+from gptrack_ctrl.lq import LQSweep, tune_lq_tracker
+from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.reference import LinearReference, cart_position_map
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -81,6 +81,7 @@ __all__ = [
     "pad_factors",
     "padded_size",
     "load",
+    "single_threaded_blas",
 ]
 
 FORMAT_VERSION = 1
@@ -417,11 +418,14 @@ def _openblas_handles() -> list[tuple[Any, Any]]:
 
 
 @contextlib.contextmanager
-def _single_threaded_blas() -> Iterator[None]:
-    """Run the N^3 LAPACK work (Cholesky and its gradient) on one OpenBLAS thread, then restore.
+def single_threaded_blas() -> Iterator[None]:
+    """Context manager: run LAPACK work on one OpenBLAS thread, then restore the previous thread counts.
 
-    On this 2-core machine, with other processes running, a threaded OpenBLAS Cholesky of 200 x 200 (as
-    used by JAX's CPU LAPACK kernels, which call scipy's OpenBLAS) measured 7-9x slower than one thread.
+    JAX's CPU Cholesky and triangular solves call scipy's OpenBLAS. On this 2-core machine with other
+    processes running, a threaded OpenBLAS measured 7-9x slower for the 200 x 200 Cholesky (+ gradient) of
+    training and ~13x slower for :func:`moments` value+gradient at N = 300 (its batched D x D Cholesky
+    factors), 136 ms vs 10.5 ms. Wrap jitted calls that contain :func:`moments` (e.g. the H-step
+    propagation) in ``with single_threaded_blas():``. A no-op where no OpenBLAS is found.
     """
     handles = _openblas_handles()
     previous = [int(get()) for get, _ in handles]
@@ -557,7 +561,7 @@ class GPModel:
         Xp, Yp, mask = _pad_data(self.X, self.Y, n_pad)
         sf2, sn2 = self.signal_std**2, self.noise_std**2
         jitter = np.zeros(self.E)
-        with jax.enable_x64(True), _single_threaded_blas():
+        with jax.enable_x64(True), single_threaded_blas():
             args = [jnp.asarray(a) for a in (Xp, Yp, mask, self.lengthscales, sf2, sn2)]
             for level in JITTERS:
                 factors, ok = _compute_factors_jit(*args, jnp.asarray(jitter))
@@ -648,7 +652,7 @@ class GPModel:
         Xp, Yp, mask = _pad_data(X, Y, padded_size(N, bucket))
         log_hyps = np.empty((E, D + 2))
         t0 = time.perf_counter()
-        with jax.enable_x64(True), _single_threaded_blas():
+        with jax.enable_x64(True), single_threaded_blas():
             Xj, maskj, lsx = jnp.asarray(Xp), jnp.asarray(mask), jnp.asarray(np.log(std_x))
             for e in range(E):
                 lo = np.concatenate([np.log(std_x) - math.log(1e4), [np.log(std_y[e]) - math.log(1e6)] * 2])
@@ -696,7 +700,7 @@ class GPModel:
         Xs = as_array("Xs", Xs, (None, self.D))
         chunk = positive_int("chunk", chunk)
         means, vars_ = [], []
-        with jax.enable_x64(True):
+        with jax.enable_x64(True), single_threaded_blas():
             for i in range(0, Xs.shape[0], chunk):
                 part = Xs[i:i + chunk]
                 if part.shape[0] < chunk and Xs.shape[0] > chunk:   # keep one compiled shape
@@ -729,7 +733,7 @@ class GPModel:
         """
         m = as_array("m", np.reshape(np.asarray(m, dtype=float), -1) if np.ndim(m) == 0 else m, (self.D,))
         s = as_psd("s", s, self.D)
-        with jax.enable_x64(True):
+        with jax.enable_x64(True), single_threaded_blas():
             M, S, V = _moments_jit(self.factors, jnp.asarray(m), jnp.asarray(s))
             M, S, V = np.asarray(M), np.asarray(S), np.asarray(V)
         return M, 0.5 * (S + S.T), s @ V

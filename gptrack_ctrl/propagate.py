@@ -30,7 +30,7 @@ import numpy as np
 
 from ._checks import as_psd, as_vector, positive_int
 from .costs import SaturatingCost
-from .gp import GPFactors, GPModel
+from .gp import GPFactors, GPModel, single_threaded_blas
 from .gp import moments as gp_moments
 from .policies import LinearPolicy, QuadraticPolicy
 from .reference import LinearReference
@@ -201,7 +201,7 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
     float, or (float, ndarray [len(policy.params)])
     """
     n, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), single_threaded_blas():
         problem = _problem(model, reference, Hr)
         belief0 = Belief(jnp.asarray(mean0), jnp.asarray(cov0))
         theta = jnp.asarray(policy.params)
@@ -228,7 +228,7 @@ def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, c
         ``E[c(x_tr_k)]``, ``k = 1 .. H``.
     """
     n, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), single_threaded_blas():
         problem = _problem(model, reference, Hr)
         costs, beliefs = _compiled(policy, cost, n, H, "trajectory")(
             jnp.asarray(policy.params), Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem)
@@ -247,7 +247,7 @@ def one_step(policy: Policy, model: Any, reference: LinearReference, mean: objec
     q = policy.q
     cost = SaturatingCost(np.zeros((q, q)))
     n, Hr, mean, cov, _ = _check(policy, model, reference, cost, mean, cov, 1)
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), single_threaded_blas():
         problem = _problem(model, reference, Hr)
         nxt = propagate_step(policy.jax_moments, jnp.asarray(policy.params),
                              Belief(jnp.asarray(mean), jnp.asarray(cov)), problem, n)

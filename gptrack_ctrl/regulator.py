@@ -26,7 +26,7 @@ from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_po
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import LinearPolicy, QuadraticPolicy, policy_from_dict
 from .reference import LinearReference
-from .simulate import Trajectory, simulate
+from .simulate import TipCost, Trajectory, simulate
 
 _FORMAT_VERSION = 1
 
@@ -107,7 +107,8 @@ class IterationRecord:
     predicted_cost : float
         Expected average stage cost of the optimised policy under the model (``V / H``); NaN at iteration 0.
     realised_cost : float
-        Average stage cost of the rollout on the true plant.
+        Average stage cost of the rollout on the true plant, scored like :func:`~gptrack_ctrl.simulate.evaluate`
+        (:class:`~gptrack_ctrl.simulate.TipCost`).
     gp_seconds, policy_seconds : float
         Time spent in GP training and policy optimisation.
     fallback : bool
@@ -198,6 +199,7 @@ class SelfTuningRegulator:
             cost = TipTrackingCost.for_plant(plant, C_r, sigma_c) if cost == "tip" else \
                 tracking_cost(np.outer(c, c), C_r, sigma_c)
         self.cost = cost
+        self._score = TipCost(plant, reference.S, sigma_c)  # realised cost: what evaluate() scores
         if self.cost.dim != self.q:
             raise ValueError(f"cost acts on {self.cost.dim} variables, the augmented state has q = {self.q}")
         self.initial_steps = max(1, round(initial_seconds / plant.dt))
@@ -244,13 +246,7 @@ class SelfTuningRegulator:
     def _rollout(self, ctrl: Any, T: int, rng: np.random.Generator) -> Trajectory:
         r = self.reference.sample(T + self.Hr - 1, rng)
         x0 = self.x0_std * rng.standard_normal(self.plant.n)
-        return simulate(self.plant, ctrl, r, x0, rng, cost=self._stage_cost, S=self.reference.S)
-
-    def _stage_cost(self, x_r: np.ndarray) -> float:
-        # the learning cost acts on x_tr; its value only depends on x and the current sample r_k
-        x_tr = np.zeros(self.q)
-        x_tr[: len(x_r)] = x_r
-        return float(self.cost(x_tr))
+        return simulate(self.plant, ctrl, r, x0, rng, cost=self._score)
 
     def _fit_model(self, rng: np.random.Generator) -> DynamicsModel:
         states = [t.x for t in self.rollouts]

@@ -61,6 +61,10 @@ def test_moments_match_monte_carlo(D: int, E: int) -> None:
     se_C = (x_c[:, :, None] * mu_c[:, None, :]).std(0) / np.sqrt(n)
 
     tol = 5.0
+    z = [np.max(np.abs(a - b) / se) for a, b, se in ((M, M_mc, se_M), (S, S_mc, se_S), (C, C_mc, se_C))]
+    err = [np.abs(M - M_mc).max(), np.abs(S - S_mc).max(), np.abs(C - C_mc).max()]
+    print(f"D={D} E={E}: max |analytic - MC| / SE for M, S, C = {z[0]:.2f}, {z[1]:.2f}, {z[2]:.2f}; "
+          f"max abs err {err[0]:.1e}, {err[1]:.1e}, {err[2]:.1e}")
     assert np.all(np.abs(M - M_mc) <= tol * se_M + 1e-12), (M, M_mc, se_M)
     assert np.all(np.abs(S - S_mc) <= tol * se_S + 1e-12), (S, S_mc, se_S)
     assert np.all(np.abs(C - C_mc) <= tol * se_C + 1e-12), (C, C_mc, se_C)

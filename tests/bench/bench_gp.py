@@ -2,19 +2,21 @@
 
 - ``GPModel.fit`` on N = 200 one-step cart-pole samples (D = 5 inputs, E = 4 outputs), default restarts.
 - jit-compiled ``moments`` value + gradient with respect to (m, s) at N = 100, 200, 300, E = 4, D = 5
-  (the cart-pole dynamics GP inside the propagation); the compile time is printed separately.
+  (the cart-pole dynamics GP inside the propagation), under ``single_threaded_blas()``; the compile time is
+  printed separately.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gptrack_ctrl.gp import GPModel, moments
+from gptrack_ctrl.gp import GPModel, moments, single_threaded_blas
 
 
 def cartpole_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -29,7 +31,9 @@ def cartpole_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 def test_fit_n200(benchmark) -> None:
     X, Y = cartpole_data(200, 0)
-    GPModel.fit(X, Y, restarts=0, maxiter=5)                      # compile outside the timing
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        GPModel.fit(X, Y, restarts=0, maxiter=5)                  # compile outside the timing
     gp = benchmark.pedantic(lambda: GPModel.fit(X, Y, rng=np.random.default_rng(1)), rounds=3, iterations=1)
     assert gp.N == 200
 
@@ -48,7 +52,7 @@ def test_moments_value_and_grad(benchmark, N: int) -> None:
     gp = GPModel.fit(X, Y, restarts=0, maxiter=50)
     rng = np.random.default_rng(3)
     A = 0.3 * rng.standard_normal((5, 5))
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), single_threaded_blas():
         m, s = jnp.asarray(X.mean(0)), jnp.asarray(A @ A.T + 0.05 * np.eye(5))
         t = time.perf_counter()
         jax.block_until_ready(_vg(gp.factors, m, s))
