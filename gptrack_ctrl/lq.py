@@ -54,7 +54,7 @@ import numpy as np
 import scipy.linalg
 
 from ._checks import as_array, as_psd, as_square, as_vector, check_rng, positive_int
-from .reference import LinearReference
+from .reference import LinearReference, augmented_state
 
 if TYPE_CHECKING:
     from .plants import Plant
@@ -138,12 +138,7 @@ class LQTracker:
 
         A flat preview of length ``Hr*p`` (in the same sample-major order) is accepted too.
         """
-        x = as_vector("x", x, self.n)
-        pv = np.asarray(preview, dtype=float)
-        if pv.ndim == 1 and pv.size == self.Hr * self.p:
-            pv = pv.reshape(self.Hr, self.p)
-        pv = as_array("preview", pv, (self.Hr, self.p))
-        return self.action(np.concatenate([x, pv.ravel()]))
+        return self.action(augmented_state(x, preview, self.n, self.p, self.Hr))
 
     # ------------------------------------------------------------------ analysis
     @property

@@ -248,3 +248,24 @@ def cart_position_map(n: int, p: int = 1) -> np.ndarray:
     S = np.zeros((positive_int("n", n), positive_int("p", p)))
     S[0, 0] = 1.0
     return S
+
+
+def augmented_state(x: object, preview: object, n: int, p: int, Hr: int) -> np.ndarray:
+    """Stack a state and its reference preview into ``x_tr = [x; r_k; ...; r_{k+Hr-1}]``.
+
+    Parameters
+    ----------
+    x : array_like [n]
+    preview : array_like [Hr, p]
+        Current sample first; a flat vector of length ``Hr*p`` in the same sample-major order is accepted.
+
+    Returns
+    -------
+    ndarray [n + p*Hr]
+    """
+    x = as_vector("x", x, n)
+    pv = np.asarray(preview, dtype=float)
+    if pv.ndim == 1 and pv.size == Hr * p:
+        pv = pv.reshape(Hr, p)
+    pv = as_array("preview", pv, (Hr, p))
+    return np.concatenate([x, pv.ravel()])

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._checks import as_array, as_vector, check_rng, positive_int
+from ._checks import as_vector, check_rng, positive_int
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
@@ -25,7 +25,7 @@ from .lq import design_lq_tracker
 from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import LinearPolicy, QuadraticPolicy, policy_from_dict
-from .reference import LinearReference
+from .reference import LinearReference, augmented_state
 from .simulate import TipCost, Trajectory, simulate
 
 _FORMAT_VERSION = 1
@@ -61,11 +61,8 @@ class LearnedTracker:
         return np.asarray(self.policy(as_vector("x_tr", x_tr, self.n + self.p * self.Hr)), dtype=float)
 
     def __call__(self, x: object, preview: object) -> np.ndarray:
-        """Input ``u`` [m] for state ``x`` [n] and preview [Hr, p] (current sample first)."""
-        x = as_vector("x", x, self.n)
-        preview = as_array("preview", np.reshape(preview, (self.Hr, self.p)) if np.size(preview) == self.Hr * self.p
-                           else preview, (self.Hr, self.p))
-        return self.action(np.concatenate([x, preview.ravel()]))
+        """Input ``u`` [m] for state ``x`` [n] and preview [Hr, p] (current sample first, or flat [Hr*p])."""
+        return self.action(augmented_state(x, preview, self.n, self.p, self.Hr))
 
     def save(self, path: str | Path) -> Path:
         """Write to ``path`` (``.npz`` appended if missing): arrays + JSON metadata, no pickle."""

@@ -110,3 +110,14 @@ def test_bad_inputs_raise():
         LinearReference([[np.nan]], [[1.0]], S)
     with pytest.raises(TypeError, match="Generator"):
         first_order().sample(10, rng=1)
+
+
+def test_augmented_state_stacks_current_sample_first():
+    from gptrack_ctrl.reference import augmented_state
+
+    preview = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])  # Hr = 3, p = 2
+    x_tr = augmented_state([0.1, 0.2], preview, 2, 2, 3)
+    np.testing.assert_array_equal(x_tr, [0.1, 0.2, 1, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(augmented_state([0.1, 0.2], preview.ravel(), 2, 2, 3), x_tr)
+    with pytest.raises(ValueError, match=r"preview must have shape \[3, 2\]"):
+        augmented_state([0.1, 0.2], preview.T, 2, 2, 3)
