@@ -35,10 +35,15 @@ with :math:`P = \Lambda_a^{-1} + \Lambda_b^{-1}` and :math:`R_s = P^{1/2} s P^{1
 
 Speed
 -----
-The E(E+1)/2 output pairs are one batched tensor op. The N x N exponent is
-``r_i + c_j + [x_i, 1] G [x_j, 1]^T`` with the data-side factor ``[X, 1]`` constant, so the reverse pass
-needs a single N x N x (D+1) product. The training set is padded to a bucket of ``N`` with zero-weight
-points (``beta = 0``, zero rows/columns of ``iK``), so growing data does not recompile.
+The E(E+1)/2 output pairs are batched (the small D x D algebra) and looped over for the N x N work, so
+each N x N block stays in cache. The log of ``Q^{ab}`` is ``[x_i, 1] G [x_j, 1]^T + r_i + c_j`` with the
+data-side factor ``[X, 1]`` constant and ``r_i`` absorbed into the small factor: one N x N x (D+1) product.
+The quadratic and trace terms are one reduction ``sum(W^{ab} * Q^{ab})`` with the data-only weights
+``W^{ab} = beta_a beta_b^T - delta_ab iK_a`` (:func:`pair_weights`, computed once per propagation). That
+reduction is a scalar per pair, so its forward pass also forms its small Jacobians (a second
+N x N x (D+1) product) and the reverse pass neither stores nor recomputes an N x N tensor. The training
+set is padded to a bucket of ``N`` with zero-weight points (``beta = 0``, zero rows/columns of ``iK``), so
+growing data does not recompile.
 
 Layers
 ------
@@ -75,6 +80,7 @@ __all__ = [
     "se_kernel",
     "predict_latent",
     "moments",
+    "pair_weights",
     "neg_log_marginal_likelihood",
     "hyper_penalty",
     "compute_factors",
@@ -188,7 +194,67 @@ def _pairs(E: int) -> tuple[np.ndarray, np.ndarray]:
     return ia, ib
 
 
-def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def pair_weights(factors: GPFactors) -> jax.Array:
+    """Weights of the N x N contractions in :func:`moments`, one per output pair (diagonal pairs first).
+
+    ``W^{ab} = beta_a beta_b^T - delta_ab iK_a``, so that ``beta_a^T Q^{ab} beta_b - delta_ab tr(iK_a Q^{aa})
+    = sum(W^{ab} * Q^{ab})``: one N x N reduction per pair. It depends on the data only; compute it once and
+    pass it to every :func:`moments` call of a propagation (it is loop-invariant).
+
+    Returns
+    -------
+    [E(E+1)/2, N, N]
+    """
+    beta = factors.beta
+    E = beta.shape[0]
+    ia, ib = _pairs(E)
+    W = beta[ia][:, :, None] * beta[ib][:, None, :]
+    return W.at[:E].add(-factors.iK)
+
+
+def _contract_pairs(L: jax.Array, cc: jax.Array, W: jax.Array, R: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per pair ``F = W * exp(L R^T + cc)`` [N, N], returned as ``F R`` [P, N, K] and ``1^T F`` [P, N].
+
+    A loop over the pairs keeps each N x N block in cache (the batched [P, N, N] tensor does not fit).
+    """
+    def one(args: tuple[jax.Array, jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        l, c, w = args
+        F = w * jnp.exp(l @ R.T + c[None, :])
+        return F @ R, jnp.sum(F, axis=0)
+
+    return jax.lax.map(one, (L, cc, W))
+
+
+@jax.custom_vjp
+def _q_contract(L: jax.Array, cc: jax.Array, W: jax.Array, R: jax.Array) -> jax.Array:
+    """``S_p = sum_{n,m} W_pnm exp(L_pn . R_m + cc_pm)`` [P]; the last column of ``R`` must be ones.
+
+    The forward pass also forms the (small) Jacobians with respect to ``L`` and ``cc``, so the reverse pass
+    is a scaling: no N x N tensor is stored or recomputed. Cotangents for ``W`` and ``R`` are exact too
+    (recomputed; XLA removes them when, as usual, the data are not differentiated).
+    """
+    J, _ = _contract_pairs(L, cc, W, R)
+    return jnp.sum(J[:, :, -1], axis=1)
+
+
+def _q_contract_fwd(L: jax.Array, cc: jax.Array, W: jax.Array,
+                    R: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    J, cs = _contract_pairs(L, cc, W, R)
+    return jnp.sum(J[:, :, -1], axis=1), (J, cs, L, cc, W, R)
+
+
+def _q_contract_bwd(res: tuple[jax.Array, ...], g: jax.Array) -> tuple[jax.Array, ...]:
+    J, cs, L, cc, W, R = res
+    dW = jax.lax.map(lambda a: a[2] * jnp.exp(a[0] @ R.T + a[1][None, :]), (L, cc, g))   # g_p Q^p
+    dR = jnp.einsum("pnm,pne->me", dW * W, L)
+    return g[:, None, None] * J, g[:, None] * cs, dW, dR
+
+
+_q_contract.defvjp(_q_contract_fwd, _q_contract_bwd)
+
+
+def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
+            weights: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Exact moments of the latent GP output at a Gaussian input ``x ~ N(m, s)``.
 
     Pure and jit-able; differentiable with respect to ``m`` and ``s`` (the factors are data and are
@@ -202,6 +268,9 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, 
         Input mean.
     s : [D, D]
         Input covariance (symmetrised internally).
+    weights : [E(E+1)/2, N, N], optional
+        ``pair_weights(factors)``, precomputed once by callers that evaluate many inputs (computed here if
+        omitted).
 
     Returns
     -------
@@ -212,7 +281,8 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, 
     V : [D, E]
         ``inv(s) cov(x, f(x))``, so that ``cov(x, f(x)) = s @ V``.
     """
-    X, beta, iK, ell, sf2 = factors.X, factors.beta, factors.iK, factors.lengthscales, factors.signal_var
+    X, beta, ell, sf2 = factors.X, factors.beta, factors.lengthscales, factors.signal_var
+    W = pair_weights(factors) if weights is None else weights
     N, D = X.shape
     E = beta.shape[0]
     s = 0.5 * (s + s.T)
@@ -231,7 +301,7 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, 
     M = jnp.sum(lb, axis=-1)
     V = jnp.einsum("edn,en->de", t * il[:, :, None], lb)                  # [D, E]
 
-    # ---- covariance over the output pairs (a <= b), batched
+    # ---- covariance over the output pairs (a <= b)
     ia, ib = _pairs(E)
     ila, ilb = il[ia], il[ib]                                             # [P, D]
     iLa, iLb = ila**2, ilb**2                                             # Lambda^-1 diagonals
@@ -247,7 +317,8 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, 
     r = -0.5 * jnp.einsum("nd,pde,ne->pn", nu, Qa, nu)                    # [P, N]
     cc = -0.5 * jnp.einsum("nd,pde,ne->pn", nu, Qb, nu)
     const = jnp.log(sf2[ia]) + jnp.log(sf2[ib]) - half_logdet             # [P]
-    # nu_i^T A nu_j = [x_i, 1] G [x_j, 1]^T with the constant data-side factor Xa = [X, 1]
+    # log Q^{ab}_ij = [x_i, 1] G [x_j, 1]^T + r_i + const + cc_j: the row terms r_i + const go into the
+    # ones column of the small factor XG, against the constant data-side factor Xa = [X, 1]
     Am = A @ m                                                            # [P, D]
     mAm = Am @ m                                                          # [P]
     G = jnp.concatenate([
@@ -256,12 +327,10 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array) -> tuple[jax.Array, 
     ], axis=1)                                                            # [P, D+1, D+1]
     Xa = jnp.concatenate([X, jnp.ones((N, 1), X.dtype)], axis=1)          # [N, D+1]
     XG = jnp.einsum("nd,pde->pne", Xa, G)                                 # [P, N, D+1] (small)
-    cross = jnp.einsum("pne,me->pnm", XG, jax.lax.stop_gradient(Xa))      # the one large product
-    Lq = jnp.exp(cross + r[:, :, None] + cc[:, None, :] + const[:, None, None])  # Q^{ab} [P, N, N]
-    second = jnp.einsum("pn,pnm,pm->p", beta[ia], Lq, beta[ib])           # beta_a^T Q beta_b
-    trace = jnp.einsum("enm,enm->e", iK, Lq[:E])                          # tr(iK_a Q^aa)
-    Sp = second - M[ia] * M[ib]
-    Sp = Sp.at[:E].add(sf2 - trace)
+    XG = XG.at[:, :, D].add(r + const[:, None])
+    # beta_a^T Q^{ab} beta_b - delta_ab tr(iK_a Q^{aa}) = sum(W^{ab} * Q^{ab}): one N x N pass per pair
+    Sp = _q_contract(XG, cc, W, Xa) - M[ia] * M[ib]
+    Sp = Sp.at[:E].add(sf2)
     S = jnp.zeros((E, E), Sp.dtype).at[ia, ib].set(Sp).at[ib, ia].set(Sp)
     return M, S, V
 

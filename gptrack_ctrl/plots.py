@@ -84,18 +84,22 @@ def plot_learning_curve(history: Sequence[Any], ax: Any = None, baseline: float 
 
 
 def plot_preview_sweep(Hr: Sequence[int], curves: Mapping[str, tuple[Sequence[float], Sequence[float]]],
-                       ax: Any = None) -> Any:
+                       ax: Any = None, points: Mapping[str, Sequence[Sequence[float]]] | None = None) -> Any:
     """Average stage cost against the preview horizon (Hall et al. 2011, Fig. 7).
 
     Parameters
     ----------
     Hr : sequence of int
-    curves : mapping name -> (means, standard errors)
+    curves : mapping name -> (means, error bars)
+    points : mapping name -> per-Hr sequences of individual results (e.g. one per seed), drawn as dots in
+        the colour of the curve of the same name
     """
     plt = _pyplot()
     ax = plt.gca() if ax is None else ax
     for name, (mean, err) in curves.items():
-        ax.errorbar(Hr, mean, yerr=err, marker="o", capsize=3, label=name)
+        line = ax.errorbar(Hr, mean, yerr=err, marker="o", capsize=3, label=name)
+        for h, values in zip(Hr, (points or {}).get(name, [])):
+            ax.plot([h] * len(values), values, ".", color=line[0].get_color(), alpha=0.5)
     ax.set_xlabel("reference preview horizon $H_r$")
     ax.set_ylabel("average stage cost")
     ax.legend(loc="best", fontsize="small")

@@ -14,9 +14,12 @@ One step maps :math:`p(x^{tr}_k) = N(\mu, \Sigma)`, :math:`x^{tr} = [x; x^r]`, t
    (the new reference noise is independent of everything).
 
 The objective is :math:`V(\psi) = \sum_{k=1}^{H} E[c(x^{tr}_k)]`. Its gradient with respect to the flat policy
-parameters comes from JAX reverse mode through a ``lax.scan`` over the H steps with a ``jax.checkpoint`` on
-each step; one compiled function serves every call with the same shapes (policy structure, H, state and
-preview sizes, padded GP size).
+parameters comes from JAX reverse mode through a ``lax.scan`` over the H steps; one compiled function serves
+every call with the same shapes (policy structure, H, state and preview sizes, padded GP size). No step is
+checkpointed: the GP moments keep no N x N residual (see :mod:`gptrack_ctrl.gp`, "Speed"), so the stored
+residuals are small, and recomputing each step in the reverse pass only cost time (measured: ~1.7x slower
+with a per-step ``jax.checkpoint``). The data-only pair weights of the GP are formed once per call, outside
+the scan.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 
 from ._checks import as_psd, as_vector, positive_int
 from .costs import SaturatingCost
-from .gp import GPFactors, GPModel, single_threaded_blas
+from .gp import GPFactors, GPModel, pair_weights, single_threaded_blas
 from .gp import moments as gp_moments
 from .policies import LinearPolicy, QuadraticPolicy
 from .reference import LinearReference
@@ -63,7 +66,7 @@ class StageCost(Protocol):
 
 
 def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, problem: Problem,
-                   n: int) -> Belief:
+                   n: int, weights: jax.Array | None = None) -> Belief:
     """One step ``p(x_tr_k) -> p(x_tr_{k+1})`` (pure JAX; see the module docstring).
 
     Parameters
@@ -77,6 +80,9 @@ def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, p
     problem : Problem
     n : int
         Plant state dimension (the first ``n`` entries of ``x_tr``).
+    weights : jax.Array, optional
+        ``gptrack_ctrl.gp.pair_weights(problem.factors)``, hoisted out of a loop over steps by the caller
+        (computed here if omitted).
 
     Returns
     -------
@@ -89,7 +95,7 @@ def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, p
     cov_tr_in = jnp.concatenate([Sigma[:, :n], Cu], axis=1)             # cov(x_tr, (x, u))   [q, D]
     m_in = jnp.concatenate([mu[:n], Mu])
     s_in = jnp.concatenate([cov_tr_in[:n], jnp.concatenate([Cu[:n].T, Su], axis=1)], axis=0)
-    M_d, S_d, V = gp_moments(problem.factors, m_in, s_in)               # V = inv(s_in) cov((x,u), Delta)
+    M_d, S_d, V = gp_moments(problem.factors, m_in, s_in, weights)      # V = inv(s_in) cov((x,u), Delta)
     cov_tr_d = cov_tr_in @ V                                            # cov(x_tr, Delta)    [q, n]
     # x' = x + Delta + w
     mean_x = mu[:n] + M_d
@@ -108,10 +114,10 @@ def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, p
 def _rollout(policy_moments: Callable, expected_cost: Callable, n: int, H: int, theta: jax.Array,
              belief0: Belief, problem: Problem) -> tuple[jax.Array, Belief]:
     """Expected stage costs [H] and the beliefs [H] after each step."""
+    weights = pair_weights(problem.factors)                             # data only: once, not per step
 
-    @jax.checkpoint
     def body(belief: Belief, _: None) -> tuple[Belief, tuple[jax.Array, Belief]]:
-        nxt = propagate_step(policy_moments, theta, belief, problem, n)
+        nxt = propagate_step(policy_moments, theta, belief, problem, n, weights)
         return nxt, (expected_cost(nxt.mean, nxt.cov), nxt)
 
     _, (costs, beliefs) = jax.lax.scan(body, belief0, None, length=H)
