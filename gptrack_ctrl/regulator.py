@@ -241,7 +241,7 @@ class SelfTuningRegulator:
 
     # ------------------------------------------------------------------ interaction
     def _rollout(self, ctrl: Any, T: int, rng: np.random.Generator) -> Trajectory:
-        r = self.reference.sample(T + self.Hr - 1, rng)
+        r = self.reference.sample(T + ctrl.Hr - 1, rng)  # T steps for a controller previewing ctrl.Hr samples
         x0 = self.x0_std * rng.standard_normal(self.plant.n)
         return simulate(self.plant, ctrl, r, x0, rng, cost=self._score)
 

@@ -65,6 +65,7 @@ def test_same_seed_same_controller(problem):
     b = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
     np.testing.assert_array_equal(a.controller.policy.params, b.controller.policy.params)
     np.testing.assert_array_equal(a.rollouts[-1].x, b.rollouts[-1].x)
+    assert [t.T for t in a.rollouts] == [a.initial_steps, a.rollout_steps] == [20, 10]  # Hr = 2 does not add steps
     c = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(6))
     assert not np.array_equal(a.controller.policy.params, c.controller.policy.params)
 
