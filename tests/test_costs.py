@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_fd
 
 from gptrack_ctrl.costs import (
     QuadraticCost,
@@ -169,15 +170,6 @@ def test_tracking_weight_is_error_weight() -> None:
 # ---------------------------------------------------------------------------------------------------------
 # JAX entry points
 # ---------------------------------------------------------------------------------------------------------
-
-
-def central_fd(f, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
-    g = np.zeros_like(x)
-    for idx in np.ndindex(x.shape):
-        e = np.zeros_like(x)
-        e[idx] = h
-        g[idx] = (f(x + e) - f(x - e)) / (2 * h)
-    return g
 
 
 @pytest.mark.parametrize("kind", ["saturating", "quadratic"])

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_fd
 from scipy.stats import multivariate_normal
 
 from gptrack_ctrl.dynamics import DynamicsModel, training_pairs
@@ -142,15 +143,6 @@ def test_padding_invariance() -> None:
 # ------------------------------------------------------------------------------------------ gradients
 
 
-def _central_fd(f, x: np.ndarray, h: float) -> np.ndarray:
-    g = np.zeros_like(x)
-    for i in np.ndindex(x.shape):
-        e = np.zeros_like(x)
-        e[i] = h
-        g[i] = (f(x + e) - f(x - e)) / (2 * h)
-    return g
-
-
 def _weighted_moments(factors, m, s, wM, wS, wV):
     M, S, V = moments(factors, m, s)
     return jnp.sum(wM * M) + jnp.sum(wS * S) + jnp.sum(wV * (s @ V))
@@ -177,7 +169,7 @@ def test_moments_gradient_matches_finite_differences(singular: bool) -> None:
         def lj(mm: np.ndarray, ss: np.ndarray) -> float:
             return float(_weighted_vg(f, jnp.asarray(mm), jnp.asarray(ss), *w)[0])
 
-        fd_m = _central_fd(lambda x: lj(x, s), m, 1e-6)
+        fd_m = central_fd(lambda x: lj(x, s), m, 1e-6)
         # symmetric perturbations of s: d/dh L(s + h (e_i e_j^T + e_j e_i^T)) = g_ij + g_ji
         fd_s = np.zeros((D, D))
         for i in range(D):
@@ -209,7 +201,7 @@ def test_moments_inside_scan_and_grad() -> None:
 
         vg = jax.jit(jax.value_and_grad(rollout))
         g = np.asarray(vg(jnp.asarray(m))[1])
-        fd = _central_fd(lambda x: float(vg(jnp.asarray(x))[0]), m, 1e-6)
+        fd = central_fd(lambda x: float(vg(jnp.asarray(x))[0]), m, 1e-6)
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
 
 
@@ -232,7 +224,7 @@ def test_marginal_likelihood_value_and_gradient() -> None:
 
         obj_vg = jax.jit(jax.value_and_grad(obj))
         val, grad = obj_vg(jnp.asarray(log_hyp))
-        fd = _central_fd(lambda th: float(obj_vg(jnp.asarray(th))[0]), log_hyp, 1e-6)
+        fd = central_fd(lambda th: float(obj_vg(jnp.asarray(th))[0]), log_hyp, 1e-6)
         nlml_vg = jax.jit(jax.value_and_grad(neg_log_marginal_likelihood))
         v0, g0 = nlml_vg(jnp.asarray(log_hyp), jnp.asarray(X), jnp.asarray(y), mask)
         nl = float(v0)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from finite_differences import central_fd
 
 from gptrack_ctrl.policies import (
     LinearPolicy,
@@ -390,15 +391,6 @@ def test_jax_moments_inside_scan(kind: int) -> None:
         np.testing.assert_allclose(Ms[i], M, rtol=1e-12)
         np.testing.assert_allclose(Ss[i], S, rtol=1e-12)
         np.testing.assert_allclose(Cs[i], C, rtol=1e-12)
-
-
-def central_fd(f, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
-    g = np.zeros_like(x)
-    for idx in np.ndindex(x.shape):
-        e = np.zeros_like(x)
-        e[idx] = h
-        g[idx] = (f(x + e) - f(x - e)) / (2 * h)
-    return g
 
 
 @pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
