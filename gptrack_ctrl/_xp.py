@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from types import ModuleType
 
 import numpy as np
@@ -12,8 +13,6 @@ def namespace(*arrays: object) -> ModuleType:
 
     JAX is only imported when it is already loaded, so the numpy path never pays its import cost.
     """
-    import sys
-
     if "jax" in sys.modules:
         import jax
         import jax.numpy as jnp

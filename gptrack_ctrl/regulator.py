@@ -161,6 +161,17 @@ class SelfTuningRegulator:
         GP training restarts, L-BFGS-B iterations and restarts of the policy search.
     progress : bool
         Show progress bars.
+
+    Attributes
+    ----------
+    history : list of IterationRecord
+        Per iteration: predicted and realised cost, data size, GP and policy-search seconds.
+    rollouts : list of Trajectory
+        Every interaction with the true plant (the GP's training data).
+    model : DynamicsModel
+        The last fitted GP dynamics model.
+    fit_seconds : float
+        Wall time of the last :meth:`fit`.
     """
 
     def __init__(self, plant: Plant, reference: LinearReference, Hr: int, *, policy: str | None = None,
@@ -206,6 +217,7 @@ class SelfTuningRegulator:
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
         self.progress = bool(progress)
+        self.fit_seconds = float("nan")
         self.history: list[IterationRecord] = []
         self.rollouts: list[Trajectory] = []
         self.model: DynamicsModel | None = None
@@ -279,18 +291,14 @@ class SelfTuningRegulator:
             n_data = sum(t.T for t in self.rollouts)
             fallback = False
             t_gp = time.perf_counter()
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always", GPOptimizationWarning)
-                try:
-                    self.model = self._fit_model(rng)
-                except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
-                    if self.model is None:
-                        raise
-                    warnings.warn(f"iteration {it}: GP fit failed ({exc}); keeping the previous model",
-                                  GPOptimizationWarning, stacklevel=2)
-                    fallback = True
-            for w in caught:
-                warnings.warn(w.message, w.category, stacklevel=2)
+            try:
+                self.model = self._fit_model(rng)
+            except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+                if self.model is None:
+                    raise
+                warnings.warn(f"iteration {it}: GP fit failed ({exc}); keeping the previous model",
+                              GPOptimizationWarning, stacklevel=2)
+                fallback = True
             t_gp = time.perf_counter() - t_gp
             result = self._improve(mean0, cov0, rng)
             predicted = float("nan")
