@@ -28,6 +28,12 @@ def problem():
     return gp, ref, mean, cov
 
 
+def make_policy(kind, rng):
+    """A linear policy on the 4-dim augmented state, or a quadratic one with the same K and random L."""
+    lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
+    return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
+
+
 def sample_step(gp, ref, policy, mean, cov, n_samples, rng):
     """Monte Carlo of one step from the joint Gaussian of (x_tr, u) that the step forms."""
     Mu, Su, Cu = policy.moments(mean, cov)
@@ -46,8 +52,7 @@ def sample_step(gp, ref, policy, mean, cov, n_samples, rng):
 def test_one_step_against_monte_carlo(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(1)
-    lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
-    policy = lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
+    policy = make_policy(kind, rng)
     m1, S1 = one_step(policy, gp, ref, mean, cov)
     n = 400_000
     samples = sample_step(gp, ref, policy, mean, cov, n, rng)
@@ -79,8 +84,7 @@ def test_predict_trajectory_consistent_with_long_term_cost(problem):
 def test_gradient_against_central_differences(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(2)
-    lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
-    policy = lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
+    policy = make_policy(kind, rng)
     cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
     H = 8
     value, grad = long_term_cost(policy, gp, ref, cost, mean, cov, H, grad=True)
