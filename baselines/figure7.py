@@ -1,110 +1,357 @@
-"""Paper Figure 7: average stage cost against the preview horizon, learned trackers beside the best LQ tracker.
+"""Paper Figure 7: average stage cost against the preview horizon, learned trackers beside the best LQ trackers.
 
-For every preview horizon ``Hr`` and seed, a learned tracker is trained with the paper's budget (6 s of random
-inputs + 8 x 3 s) and the best-R receding-horizon LQ tracker is tuned on the true plant; all are evaluated on
-the same 20 references of 30 s (common random numbers across Hr and controllers).
+For every preview horizon ``Hr``, policy structure and seed a learned tracker is trained with the paper's budget
+(6 s of random inputs + ``--iterations`` x 3 s); for every ``Hr`` the best-R LQ tracker is tuned on the true
+plant, with the paper's receding horizon (20 steps = 3 s, "LQ H=20") and with the infinite horizon ("LQ inf").
+Every controller is then evaluated on the same ``--n-eval`` references of ``--seconds`` (references starting at
+rest; common random numbers across Hr, controllers and seeds), and again on references whose first sample is
+drawn from the stationary law (``reference.stationary()``: large initial steps), counting dropped poles.
 
-    python baselines/figure7.py                          # Hr = 1..7, seed 0, linear policy
-    python baselines/figure7.py --Hr 1 3 7 --seeds 0 1 2 # the issue-6 table
-    python baselines/figure7.py --policies linear quadratic --out results/fig7
+Each (Hr, policy, seed) fit and each (Hr, LQ law) tuning is one independent task run by
+:mod:`gptrack_ctrl.sweep` on local processes (``--jobs``) or a Dask cluster (``--scheduler``). Every finished
+task is appended to ``OUT/records.jsonl``; ``--resume`` skips the tasks already there. The summary is
+``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (printed) and ``OUT/figure7.png``.
+
+    python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 2 policies x 5 seeds = 70 fits
+    python baselines/figure7.py --jobs 2 --resume          # continue an interrupted sweep
+    python baselines/figure7.py --Hr 1 3 7 --seeds 0 1 2 --policies linear
+    python baselines/figure7.py --policies                 # LQ trackers only
+    python baselines/figure7.py --learner-options '{"train_start": "rest"}' --out results/fig7_rest   # ablation
+    python baselines/figure7.py --scheduler tcp://10.0.0.5:8786   # a Dask cluster (pip install "gptrack-ctrl[sweep]")
+    python baselines/figure7.py --replot                   # redraw from OUT/figure7.json
+    python baselines/figure7.py --Hr 1 --seeds 0 --iterations 1 --n-eval 2 --seconds 3 --out /tmp/fig7  # smoke test
+
+Dask workers should run one thread each (``dask worker ADDRESS --nthreads 1``, started with
+``OMP_NUM_THREADS=1``) and have ``gptrack_ctrl`` installed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.lq import tune_lq_tracker
 from gptrack_ctrl.plots import _pyplot, plot_preview_sweep, save_figure
 from gptrack_ctrl.regulator import SelfTuningRegulator
 from gptrack_ctrl.simulate import evaluate
+from gptrack_ctrl.sweep import make_executor, run_tasks
+
+HORIZON_SECONDS = 3.0  # the paper's receding horizon: 20 steps of 0.15 s
+LQ_NAMES = ("LQ H=20", "LQ inf")
+POLICIES = ("linear", "quadratic")
+#: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
-def summarise(records: list[dict], seconds: float, n_eval: int, out: Path) -> None:
-    """Write ``figure7.md``/``figure7.json``/``figure7.png`` from per-(Hr, controller) records."""
+# ---------------------------------------------------------------------------------------------- work units
+@contextlib.contextmanager
+def _one_thread() -> Iterator[None]:
+    """Limit BLAS/OpenMP pools to one thread inside a task when threadpoolctl is available."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(1):
+        yield
+
+
+def _evaluate_both(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int,
+                   eval_seed: int) -> dict[str, Any]:
+    """Evaluation on at-rest references (seed ``eval_seed + 1``) and on stationary ones (``eval_seed + 2``)."""
+    table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1))
+    steps = evaluate({name: controller}, plant, reference.stationary(), n_eval, T,
+                     np.random.default_rng(eval_seed + 2))
+    return {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
+            "costs": table.costs[0].tolist(), "stationary_mean": float(steps.mean[0]),
+            "stationary_stderr": float(steps.stderr[0]), "stationary_falls": int(steps.falls[0]),
+            "stationary_costs": steps.costs[0].tolist()}
+
+
+def lq_task(Hr: int, horizon: int | None, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:
+    """Tune the best-R LQ tracker (receding ``horizon`` steps, or infinite for ``None``) and evaluate it.
+
+    R is chosen on ``n_eval`` references drawn with ``eval_seed`` (padded to ``Hr_max``, so every Hr sees the
+    same ones); the evaluation uses ``eval_seed + 1`` like :func:`learned_task`.
+    """
+    with _one_thread():
+        t0 = time.perf_counter()
+        plant, reference, _ = paper_problem("cartpole")
+        T = round(seconds / plant.dt)
+        tracker, sweep = tune_lq_tracker(plant, reference, Hr, horizon=horizon, n_trajectories=n_eval, T=T,
+                                         rng=np.random.default_rng(eval_seed), pad_Hr=Hr_max)
+        name = LQ_NAMES[0] if horizon is not None else LQ_NAMES[1]
+        if horizon is not None and horizon != round(HORIZON_SECONDS / plant.dt):
+            name = f"LQ H={horizon}"
+        record = {"kind": "lq", "Hr": Hr, "controller": name, "horizon": horizon, "R": float(sweep.best_R)}
+        record.update(_evaluate_both(name, tracker, plant, reference, n_eval, T, eval_seed))
+        record["task_s"] = time.perf_counter() - t0
+    return record
+
+
+def learned_task(Hr: int, policy: str, seed: int, iterations: int, n_eval: int, seconds: float, eval_seed: int,
+                 options: dict) -> dict:
+    """Fit a learned tracker (``SelfTuningRegulator(..., **options)``, seed ``seed``) and evaluate it."""
+    with _one_thread():
+        t0 = time.perf_counter()
+        plant, reference, _ = paper_problem("cartpole")
+        T = round(seconds / plant.dt)
+        stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
+        stc.fit(iterations=iterations, rng=np.random.default_rng(seed))
+        record = {"kind": "learned", "Hr": Hr, "controller": policy, "seed": seed, "options": dict(options)}
+        record.update(_evaluate_both(policy, stc.controller, plant, reference, n_eval, T, eval_seed))
+        record.update(fit_s=float(stc.fit_seconds), history=stc.history_dicts(), task_s=time.perf_counter() - t0)
+    return record
+
+
+def run_record(fn: str, kwargs: dict) -> dict:
+    """One task by name (``"lq_task"`` / ``"learned_task"``), its record tagged with the task itself."""
+    record = {"lq_task": lq_task, "learned_task": learned_task}[fn](**kwargs)
+    record["task"] = {"fn": fn, "kwargs": kwargs}
+    return record
+
+
+def build_tasks(args: argparse.Namespace, options: dict) -> list[dict]:
+    """All tasks of the sweep, the long ones (learned, large Hr, quadratic) first for load balancing."""
+    Hr_max = max(args.Hr)
+    common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed}
+    learned = [{"fn": "learned_task", "kwargs": {"Hr": Hr, "policy": policy, "seed": seed,
+                                                 "iterations": args.iterations, **common, "options": options}}
+               for Hr in sorted(args.Hr, reverse=True) for policy in sorted(args.policies, reverse=True)
+               for seed in args.seeds]
+    horizon = round(HORIZON_SECONDS / paper_problem("cartpole")[0].dt)
+    lq = [{"fn": "lq_task", "kwargs": {"Hr": Hr, "horizon": h, **common, "Hr_max": Hr_max}}
+          for Hr in sorted(args.Hr, reverse=True) for h in (horizon, None)]
+    return learned + lq
+
+
+def _key(task: dict) -> str:
+    return json.dumps(task, sort_keys=True)
+
+
+def load_records(path: Path) -> list[dict]:
+    """The records of ``records.jsonl`` (a truncated last line from an interrupted run is ignored)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            if line.strip():
+                records.append(json.loads(line))
+    return records
+
+
+# ---------------------------------------------------------------------------------------------- summary
+def _fmt(x: float | None, spec: str = ".4f") -> str:
+    return "–" if x is None or not np.isfinite(x) else format(x, spec)
+
+
+def summarise(records: list[dict], args: dict, out: Path) -> str:
+    """Write ``figure7.json``, ``figure7.md`` (returned and printed) and ``figure7.png`` from the records."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "figure7.json").write_text(json.dumps({"args": args, "records": records}, indent=1))
     Hrs = sorted({r["Hr"] for r in records})
-    groups = list(dict.fromkeys(r["controller"].split(" s")[0] for r in records))
-    learned_names = list(dict.fromkeys(r["controller"] for r in records if r["controller"] != "LQ"))
-    curves: dict[str, tuple[list[float], list[float]]] = {g: ([], []) for g in groups}
-    points: dict[str, list[list[float]]] = {g: [] for g in groups}
+    found = {r["controller"] for r in records if r["kind"] == "lq"}
+    lq_names = [n for n in LQ_NAMES if n in found] + sorted(found - set(LQ_NAMES))
+    policies = [p for p in POLICIES if any(r["kind"] == "learned" and r["controller"] == p for r in records)]
+    lq = {(r["Hr"], r["controller"]): r for r in records if r["kind"] == "lq"}
+    learned = {(Hr, p): sorted((r for r in records if r["kind"] == "learned" and r["Hr"] == Hr
+                                and r["controller"] == p), key=lambda r: r["seed"])
+               for Hr in Hrs for p in policies}
+    n_eval = args.get("n_eval")
+    base = LQ_NAMES[0]
+
+    def seed_stats(sel: list[dict]) -> tuple[float, float]:
+        means = np.array([r["mean"] for r in sel])
+        if len(sel) == 0:
+            return float("nan"), float("nan")
+        if len(sel) == 1:  # one seed: the standard error over the references
+            return float(means[0]), float(sel[0]["stderr"])
+        return float(means.mean()), float(means.std(ddof=1) / np.sqrt(len(means)))
+
+    # (i) main table
+    head = ["Hr", f"{base} best R", base, *[n for n in lq_names if n != base]]
+    for p in policies:
+        head += [f"{p} mean ± se", f"{p} median /{base}", f"{p} worst /{base}", f"{p} falls"]
     rows = []
     for Hr in Hrs:
-        at = {r["controller"]: r for r in records if r["Hr"] == Hr}
-        for g in groups:
-            sel = [r for name, r in at.items() if name.split(" s")[0] == g]
-            means = np.array([r["mean"] for r in sel])
-            # error bar: standard error over the references (one controller) or over the seeds
-            spread = sel[0]["stderr"] if len(sel) == 1 else np.std(means, ddof=1) / np.sqrt(len(sel))
-            curves[g][0].append(float(means.mean()))
-            curves[g][1].append(float(spread))
-            points[g].append(means.tolist())
-        rows.append(f"| {Hr} | {at['LQ']['R']:.2g} | {at['LQ']['mean']:.4f} | "
-                    + " | ".join(f"{at[n]['mean']:.4f}" for n in learned_names) + " |")
-    header = "| Hr | best R | LQ | " + " | ".join(learned_names) + " |"
-    md = "\n".join([header, "|" + "---|" * (3 + len(learned_names))] + rows)
-    print(f"\naverage stage cost (exact tip cost, sigma_c = 0.25) over {n_eval} references of {seconds:g} s\n\n{md}")
-    (out / "figure7.md").write_text(md + "\n")
-    (out / "figure7.json").write_text(json.dumps({"seconds": seconds, "n_eval": n_eval, "records": records},
-                                                 indent=2))
+        b = lq.get((Hr, base))
+        row = [str(Hr), _fmt(b["R"], ".3g") if b else "–", _fmt(b["mean"]) if b else "–"]
+        row += [_fmt(lq[(Hr, n)]["mean"]) if (Hr, n) in lq else "–" for n in lq_names if n != base]
+        for p in policies:
+            sel = learned[(Hr, p)]
+            if not sel:
+                row += ["–"] * 4
+                continue
+            m, se = seed_stats(sel)
+            ratios = np.array([r["mean"] for r in sel]) / b["mean"] if b else np.array([np.nan])
+            runs = sum(len(r["costs"]) for r in sel)
+            row += [f"{m:.4f} ± {se:.4f}", _fmt(float(np.median(ratios)), ".2f"), _fmt(float(ratios.max()), ".2f"),
+                    f"{sum(r['falls'] for r in sel)}/{runs}"]
+        rows.append(row)
+    seeds = sorted({r["seed"] for r in records if r["kind"] == "learned"})
+    lines = [f"## Figure 7: average stage cost (tip cost, sigma_c = 0.25) over {n_eval} references of "
+             f"{args.get('seconds')} s starting at rest", ""]
+    if policies:
+        lines += [f"Learned: {args.get('iterations')} iterations, seeds {seeds}, "
+                  f"options {json.dumps(args.get('learner_options') or {})}; mean ± standard error over seeds "
+                  f"(over references for a single seed); ratios are per seed to {base}; falls = rollouts with a "
+                  "dropped pole.", ""]
+    lines.append(_table(head, rows))
+
+    # (ii) large initial steps
+    head2 = ["Hr", *lq_names, *policies]
+    rows2 = []
+    for Hr in Hrs:
+        row = [str(Hr)]
+        for n in lq_names:
+            r = lq.get((Hr, n))
+            row.append(f"{r['stationary_falls']}/{len(r['stationary_costs'])} ({r['stationary_mean']:.3f})"
+                       if r else "–")
+        for p in policies:
+            sel = learned[(Hr, p)]
+            row.append(f"{sum(r['stationary_falls'] for r in sel)}/{sum(len(r['stationary_costs']) for r in sel)}"
+                       f" ({np.mean([r['stationary_mean'] for r in sel]):.3f})" if sel else "–")
+        rows2.append(row)
+    lines += ["", "## Large initial steps: references with r_0 from the stationary law", "",
+              "Falls / rollouts (mean average stage cost); learned summed over seeds.", "", _table(head2, rows2)]
+
+    # (iii) fit time
+    rows3 = []
+    for p in policies:
+        fit = np.array([r["fit_s"] for Hr in Hrs for r in learned[(Hr, p)]])
+        rows3.append([p, str(fit.size), f"{np.median(fit):.0f}", f"{fit.max():.0f}"])
+    if rows3:
+        lines += ["", "## Fit time", "", _table(["policy", "fits", "median fit s", "max fit s"], rows3)]
+    md = "\n".join(lines) + "\n"
+    (out / "figure7.md").write_text(md)
+    print(md)
+
+    # figure
+    curves: dict[str, tuple[list[float], list[float]]] = {}
+    points: dict[str, list[list[float]]] = {}
+    for n in lq_names:
+        curves[n] = ([lq[(Hr, n)]["mean"] if (Hr, n) in lq else np.nan for Hr in Hrs],
+                     [lq[(Hr, n)]["stderr"] if (Hr, n) in lq else np.nan for Hr in Hrs])
+    for p in policies:
+        stats = [seed_stats(learned[(Hr, p)]) for Hr in Hrs]
+        curves[f"learned {p}"] = ([s[0] for s in stats], [s[1] for s in stats])
+        points[f"learned {p}"] = [[r["mean"] for r in learned[(Hr, p)]] for Hr in Hrs]
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     plot_preview_sweep(Hrs, curves, ax, points)
-    n_seeds = max(len(p) for p in points[groups[-1]])
-    ax.set_title("Cart-pole tracking (Hall et al. 2011, Fig. 7)" + (f"; dots: {n_seeds} seeds" if n_seeds > 1 else ""))
-    print(f"wrote {save_figure(fig, out / 'figure7.png')}")
+    ax.set_xticks(Hrs)
+    ax.set_title("Cart-pole tracking (Hall et al. 2011, Fig. 7)"
+                 + (f"; dots: {len(seeds)} seeds" if len(seeds) > 1 else ""))
+    print(f"wrote {out / 'figure7.md'}, {out / 'figure7.json'}, {save_figure(fig, out / 'figure7.png')}")
+    return md
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)))
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic"])
-    parser.add_argument("--cost", choices=["tip", "quadratic-form"], default="tip",
-                        help="learning cost (default: exact tip distance; 'quadratic-form' is the paper's Q_tr)")
-    parser.add_argument("--warm-start", choices=["none", "lq"], default="none",
-                        help="start the policy search from the small-signal LQ policy (uses the plant model)")
-    parser.add_argument("--n-eval", type=int, default=20)
-    parser.add_argument("--seconds", type=float, default=30.0)
-    parser.add_argument("--eval-seed", type=int, default=12345)
-    parser.add_argument("--out", default="results/figure7")
-    parser.add_argument("--replot", action="store_true", help="only redraw from OUT/figure7.json")
-    args = parser.parse_args()
+def _table(head: list[str], rows: list[list[str]]) -> str:
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+                     + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+# ---------------------------------------------------------------------------------------------- main
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
+    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=POLICIES,
+                    help="learned policy structures (both); none: LQ only")
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
+    ap.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs (8)")
+    ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run on this Dask scheduler instead of local processes")
+    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference in s (30)")
+    ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation references")
+    ap.add_argument("--learner-options", metavar="JSON", default="{}",
+                    help="JSON dict of keyword arguments for SelfTuningRegulator (ablations)")
+    ap.add_argument("--out", default="results/figure7", help="output folder (results/figure7)")
+    ap.add_argument("--resume", action="store_true",
+                    help="skip the tasks already in OUT/records.jsonl (without it, an old file is moved to "
+                    "records.jsonl.prev)")
+    ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure7.json")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
+    args = ap.parse_args(argv)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.replot:
         saved = json.loads((out / "figure7.json").read_text())
-        summarise(saved["records"], saved["seconds"], saved["n_eval"], out)
-        return
+        summarise(saved["records"], saved["args"], out)
+        return 0
+    if min(args.Hr) < 1 or args.n_eval < 1 or args.seconds <= 0 or args.iterations < 0 or args.jobs < 1:
+        ap.error("need Hr >= 1, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
+    if args.policies and not args.seeds:
+        ap.error("--seeds is empty but --policies asks for learned trackers")
+    try:
+        options = json.loads(args.learner_options)
+    except json.JSONDecodeError as exc:
+        ap.error(f"--learner-options is not valid JSON: {exc}")
+    if not isinstance(options, dict) or {"policy", "progress"} & set(options):
+        ap.error("--learner-options must be a JSON object of SelfTuningRegulator keywords other than "
+                 "policy / progress")
+    if args.policies:  # catch a misspelt option before launching the sweep
+        plant, reference, _ = paper_problem("cartpole")
+        try:
+            SelfTuningRegulator(plant, reference, min(args.Hr), policy=args.policies[0], progress=False, **options)
+        except (TypeError, ValueError) as exc:
+            ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
 
-    plant, reference, _ = paper_problem("cartpole")
-    T = round(args.seconds / plant.dt)
-    records = []
-    for Hr in args.Hr:
-        t0 = time.perf_counter()
-        lq, sweep = tune_lq_tracker(plant, reference, Hr, horizon=round(3.0 / plant.dt), n_trajectories=args.n_eval,
-                                    T=T, rng=np.random.default_rng(args.eval_seed), pad_Hr=max(args.Hr))
-        controllers: dict[str, object] = {"LQ": lq}
-        fit_s: dict[str, float] = {}
-        for kind in args.policies:
-            for seed in args.seeds:
-                stc = SelfTuningRegulator(plant, reference, Hr, policy=kind, cost=args.cost, progress=False,
-                                          warm_start=None if args.warm_start == "none" else args.warm_start)
-                stc.fit(rng=np.random.default_rng(seed))
-                controllers[f"{kind} s{seed}"] = stc.controller
-                fit_s[f"{kind} s{seed}"] = stc.fit_seconds
-        table = evaluate(controllers, plant, reference, args.n_eval, T, np.random.default_rng(args.eval_seed + 1))
-        for name, mean, se in zip(table.names, table.mean, table.stderr):
-            records.append({"Hr": Hr, "controller": name, "mean": float(mean), "stderr": float(se),
-                            "R": sweep.best_R if name == "LQ" else None, "fit_s": fit_s.get(name)})
-        print(f"Hr = {Hr} done in {time.perf_counter() - t0:.0f} s: " + ", ".join(
-            f"{n} {m:.4f}" for n, m in zip(table.names, table.mean)), flush=True)
-    summarise(records, args.seconds, args.n_eval, out)
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = out / "records.jsonl"
+    tasks = build_tasks(args, options)
+    wanted = {_key(t) for t in tasks}
+    done = {_key(r["task"]): r for r in load_records(jsonl) if "task" in r} if args.resume else {}
+    done = {k: r for k, r in done.items() if k in wanted}
+    todo = [t for t in tasks if _key(t) not in done]
+    if not args.resume and jsonl.exists() and jsonl.stat().st_size:
+        jsonl.replace(jsonl.with_suffix(".jsonl.prev"))  # a fresh sweep; keep the previous records aside
+    print(f"{len(tasks)} tasks ({len(done)} already in {jsonl}, {len(todo)} to run) on "
+          + (f"Dask scheduler {args.scheduler}" if args.scheduler else f"{args.jobs} local process(es)"),
+          flush=True)
+
+    def save(i: int, record: dict) -> None:
+        with jsonl.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        r = record
+        extra = f" seed {r['seed']}, fit {r['fit_s']:.0f} s" if r["kind"] == "learned" else f" R {r['R']:.3g}"
+        tqdm.write(f"  Hr {r['Hr']} {r['controller']}:{extra}: cost {r['mean']:.4f}, falls {r['falls']}, "
+                   f"large steps {r['stationary_mean']:.4f} ({r['stationary_falls']} falls)")
+
+    if args.scheduler is None and args.jobs > 1:
+        for k, v in WORKER_ENV.items():  # inherited by the spawned workers
+            os.environ.setdefault(k, v)
+        if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_ONE_THREAD).strip()
+    t0 = time.perf_counter()
+    new = []
+    if todo:
+        with make_executor(args.jobs, args.scheduler) as ex:
+            new = run_tasks(run_record, todo, ex, desc="figure 7", on_result=save)
+    print(f"sweep took {time.perf_counter() - t0:.0f} s", flush=True)
+    by_key = {**done, **{_key(r["task"]): r for r in new}}
+    records = [by_key[_key(t)] for t in tasks]
+    records.sort(key=lambda r: (r["Hr"], r["kind"] != "lq", r["controller"], r.get("seed", -1)))
+    summarise(records, {**vars(args), "learner_options": options}, out)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

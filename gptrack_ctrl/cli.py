@@ -23,7 +23,7 @@ from .simulate import ZeroController, evaluate
 
 
 def paper_problem(name: str) -> tuple[Plant, LinearReference, int | None]:
-    """The paper's plant and reference class (DESIGN §5) by name, and the forced ``Hr`` if any.
+    """The paper's plant and reference class by name, and the forced ``Hr`` if any.
 
     ``"cartpole"``: first-order reference ``a = 0.98`` with stationary std ``l`` moving the cart.
     ``"double"``: sinusoid of 0.8 rad/s with amplitude ``~ N(0, l^2)``; preview ``[position, rate]``

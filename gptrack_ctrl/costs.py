@@ -3,7 +3,7 @@
 - :class:`SaturatingCost`: ``c(x) = 1 - exp(-1/2 (x - t)^T W (x - t))`` (PILCO's saturating cost);
 - :class:`QuadraticCost`: ``c(x) = (x - t)^T W (x - t)``;
 - :func:`tracking_cost` / :func:`quadratic_tracking_cost`: the tracking-error costs on
-  ``x_tr = [x; x_r]`` with ``e = [I, -C_r] x_tr`` and ``Q_tr = [I, -C_r]^T Q [I, -C_r]`` (DESIGN §4).
+  ``x_tr = [x; x_r]`` with ``e = [I, -C_r] x_tr`` and ``Q_tr = [I, -C_r]^T Q [I, -C_r]``.
 
 The expectations are written once as pure JAX functions (:func:`saturating_expected`,
 :func:`quadratic_expected`), usable under ``jax.jit``/``jax.grad``/``jax.lax.scan`` with float64 inputs inside
@@ -252,7 +252,7 @@ def tracking_cost(Q: object, C_r: object, sigma_c: float = 0.25) -> SaturatingCo
     Parameters
     ----------
     Q : array_like [n, n]
-        PSD weight on the tracking error ``e = [I, -C_r] x_tr`` (DESIGN §4: ``Q = c^T c``).
+        PSD weight on the tracking error ``e = [I, -C_r] x_tr`` (the tip: ``Q = c^T c``).
     C_r : array_like [n, p*Hr]
         Preview output map.
     sigma_c : float, default 0.25

@@ -1,8 +1,10 @@
 r"""GP dynamics model: training pairs from rollouts, ``(x_k, u_k) -> x_{k+1} - x_k``.
 
-The model is :math:`x_{k+1} = x_k + \Delta(x_k, u_k) + w_k` with one GP per state (output ``a`` of the
+The model is :math:`x_{k+1} = x_k + \Delta(P_x x_k, u_k) + w_k` with one GP per state (output ``a`` of the
 :class:`~gptrack_ctrl.gp.GPModel`) and the GP noise variances as the dynamics noise ``w_k``
-(``noise_var``). The propagation (``propagate.py``) uses :attr:`DynamicsModel.factors` with
+(``noise_var``). The GP sees the states ``state_inputs`` (all by default): a cart's position, on which the
+dynamics do not depend, can be left out, so that what is learned in one place of the track holds in every
+other. The propagation (``propagate.py``) uses :attr:`DynamicsModel.factors` with
 :func:`gptrack_ctrl.gp.moments` on the joint Gaussian of ``(x, u)`` and then forms ``x' = x + Delta``.
 """
 
@@ -11,10 +13,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import control
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_array
-from .gp import DEFAULT_BUCKET, GPFactors, GPModel, _load_npz, _save_npz
+from ._checks import as_array, as_vector
+from .gp import DEFAULT_BUCKET, GPFactors, GPModel, _load_npz, _save_npz, predict_latent
 
 __all__ = ["DynamicsModel", "training_pairs"]
 
@@ -80,18 +85,21 @@ class DynamicsModel:
         Dynamics noise variance of ``x'`` per state (the GP noise variances).
     """
 
-    def __init__(self, gp: GPModel, n: int, m: int) -> None:
+    def __init__(self, gp: GPModel, n: int, m: int, state_inputs: Sequence[int] | None = None) -> None:
         if not isinstance(gp, GPModel):
             raise TypeError(f"gp must be a GPModel, got {type(gp).__name__}")
-        if gp.E != n or gp.D != n + m:
-            raise ValueError(f"gp must map [n + m] = {n + m} inputs to [n] = {n} outputs, got D={gp.D}, "
-                             f"E={gp.E}")
+        self.state_inputs = _state_inputs(state_inputs, int(n))
+        d = len(self.state_inputs) + m
+        if gp.E != n or gp.D != d:
+            raise ValueError(f"gp must map {len(self.state_inputs)} states + {m} inputs = {d} inputs to [n] = "
+                             f"{n} outputs, got D={gp.D}, E={gp.E}")
         self.gp, self.n, self.m = gp, int(n), int(m)
 
     @classmethod
     def fit(cls, states_list: object, inputs_list: object, *, restarts: int = 2,
             rng: np.random.Generator | None = None, maxiter: int = 300, verbose: bool = False,
-            bucket: int = DEFAULT_BUCKET, init: DynamicsModel | None = None) -> DynamicsModel:
+            bucket: int = DEFAULT_BUCKET, init: DynamicsModel | None = None,
+            state_inputs: Sequence[int] | None = None) -> DynamicsModel:
         """Build the training pairs of the rollouts and train the GP (see :meth:`GPModel.fit`).
 
         Parameters
@@ -102,12 +110,16 @@ class DynamicsModel:
             Passed to :meth:`GPModel.fit`.
         init : DynamicsModel, optional
             Warm start from a previous model's hyperparameters.
+        state_inputs : sequence of int, optional
+            Indices of the states the GP sees (all by default).
         """
         X, Y = training_pairs(states_list, inputs_list)
         n = Y.shape[1]
-        gp = GPModel.fit(X, Y, restarts=restarts, rng=rng, maxiter=maxiter, verbose=verbose, bucket=bucket,
-                         init=None if init is None else init.gp)
-        return cls(gp, n, X.shape[1] - n)
+        m = X.shape[1] - n
+        columns = np.concatenate([_state_inputs(state_inputs, n), n + np.arange(m)])
+        gp = GPModel.fit(X[:, columns], Y, restarts=restarts, rng=rng, maxiter=maxiter, verbose=verbose,
+                         bucket=bucket, init=None if init is None else init.gp)
+        return cls(gp, n, m, state_inputs)
 
     from_rollouts = fit
 
@@ -115,6 +127,12 @@ class DynamicsModel:
     def noise_var(self) -> np.ndarray:
         """Dynamics noise variances [n] (GP noise variances)."""
         return self.gp.noise_var
+
+    @property
+    def input_map(self) -> np.ndarray:
+        """Selection matrix ``P`` [gp.D, n + m] with ``gp input = P (x, u)``."""
+        columns = np.concatenate([self.state_inputs, self.n + np.arange(self.m)])
+        return np.eye(self.n + self.m)[columns]
 
     @property
     def factors(self) -> GPFactors:
@@ -139,13 +157,44 @@ class DynamicsModel:
         single = np.ndim(x) == 1
         x = as_array("x", np.atleast_2d(np.asarray(x, dtype=float)), (None, self.n))
         u = as_array("u", np.atleast_2d(np.asarray(u, dtype=float)), (x.shape[0], self.m))
-        mu, var = self.gp.predict(np.column_stack([x, u]))
+        mu, var = self.gp.predict(np.column_stack([x[:, self.state_inputs], u]))
         mean, var = x + mu, var + self.noise_var
         return (mean[0], var[0]) if single else (mean, var)
 
+    def linearize(self, x_eq: object = None, u_eq: object = None, dt: float | bool = True) -> control.StateSpace:
+        r"""Discrete linear model of the GP mean dynamics about ``(x_eq, u_eq)`` (upright, zero input by default).
+
+        :math:`x' \approx x_{eq} + \mu(x_{eq}, u_{eq}) + A (x - x_{eq}) + B (u - u_{eq})` with
+        :math:`A = I + \partial\mu/\partial x` and :math:`B = \partial\mu/\partial u`, the exact Jacobians of
+        the posterior mean :math:`\mu` of ``x' - x`` (JAX). This is the learner's own linearisation: it uses the
+        data, never the plant.
+
+        Parameters
+        ----------
+        x_eq : array_like [n], optional
+        u_eq : array_like [m], optional
+        dt : float or True
+            Sample period for the returned system (``True``: discrete, unspecified).
+
+        Returns
+        -------
+        control.StateSpace
+            ``(A, B, I, 0)``, discrete.
+        """
+        x_eq = np.zeros(self.n) if x_eq is None else as_vector("x_eq", x_eq, self.n)
+        u_eq = np.zeros(self.m) if u_eq is None else as_vector("u_eq", u_eq, self.m)
+        P = self.input_map
+        with jax.enable_x64(True):
+            factors = self.gp.factors
+            J = jax.jacobian(lambda z: predict_latent(factors, z[None])[0][0])(jnp.asarray(P @ np.r_[x_eq, u_eq]))
+            J = np.asarray(J) @ P                                    # [n, n + m]
+        A, B = np.eye(self.n) + J[:, :self.n], J[:, self.n:]
+        return control.ss(A, B, np.eye(self.n), np.zeros((self.n, self.m)), dt)
+
     def save(self, path: str | Path) -> Path:
         """Write to ``path`` (``.npz`` + JSON metadata, no pickle)."""
-        meta = {**self.gp._meta(), "class": "DynamicsModel", "n": self.n, "m": self.m}
+        meta = {**self.gp._meta(), "class": "DynamicsModel", "n": self.n, "m": self.m,
+                "state_inputs": self.state_inputs.tolist()}
         return _save_npz(path, self.gp._arrays(), meta)
 
     @classmethod
@@ -154,7 +203,19 @@ class DynamicsModel:
         data, meta = _load_npz(path)
         if meta.get("class") != "DynamicsModel":
             raise ValueError(f"{path} holds a {meta.get('class')!r}, not a DynamicsModel")
-        return cls(GPModel._from_arrays(data, meta), int(meta["n"]), int(meta["m"]))
+        return cls(GPModel._from_arrays(data, meta), int(meta["n"]), int(meta["m"]), meta.get("state_inputs"))
 
     def __repr__(self) -> str:
-        return f"DynamicsModel(n={self.n}, m={self.m}, N={self.gp.N})"
+        return f"DynamicsModel(n={self.n}, m={self.m}, state_inputs={self.state_inputs.tolist()}, N={self.gp.N})"
+
+
+def _state_inputs(state_inputs: Sequence[int] | None, n: int) -> np.ndarray:
+    """Checked, sorted state indices fed to the GP (all ``n`` states when ``None``)."""
+    if state_inputs is None:
+        return np.arange(n)
+    idx = np.asarray(state_inputs)
+    if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+        raise ValueError(f"state_inputs must be a non-empty sequence of state indices, got {state_inputs!r}")
+    if idx.min() < 0 or idx.max() >= n or len(set(idx.tolist())) != idx.size:
+        raise ValueError(f"state_inputs must be distinct indices in [0, {n}), got {idx.tolist()}")
+    return np.sort(idx)

@@ -4,8 +4,10 @@ One step maps :math:`p(x^{tr}_k) = N(\mu, \Sigma)`, :math:`x^{tr} = [x; x^r]`, t
 (Hall et al. 2011, Sec. III-B):
 
 1. policy moments: :math:`p(u_k)` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`;
-2. GP moment matching at the Gaussian input :math:`(x_k, u_k)`: :math:`\Delta_k = x_{k+1} - x_k` with
-   :math:`V = \operatorname{cov}((x, u))^{-1} \operatorname{cov}((x, u), \Delta)`;
+2. GP moment matching at the Gaussian input :math:`z = P (x_k, u_k)` (``P`` selects the states the GP
+   sees): :math:`\Delta_k = x_{k+1} - x_k` with
+   :math:`V = \operatorname{cov}((x, u))^{-1} \operatorname{cov}((x, u), \Delta) = P^T V_z`, since
+   :math:`\Delta` depends on :math:`(x, u)` only through :math:`z`;
    :math:`x_{k+1} = x_k + \Delta_k + w_k`, :math:`w_k \sim N(0, \operatorname{diag}(\sigma_n^2))`;
 3. Kalman predict of the preview state :math:`x^r_{k+1} = A_r x^r_k + B_r n_k`;
 4. cross-covariances by conditional independence: :math:`\Delta \perp x^r \mid (x, u)` gives
@@ -49,9 +51,10 @@ class Belief(NamedTuple):
 
 
 class Problem(NamedTuple):
-    """The non-differentiated data of one propagation: GP factors and the preview model."""
+    """The non-differentiated data of one propagation: GP factors, GP input map and the preview model."""
 
     factors: GPFactors
+    P: jax.Array
     A_r: jax.Array
     B_r: jax.Array
 
@@ -95,7 +98,9 @@ def propagate_step(policy_moments: Callable, theta: jax.Array, belief: Belief, p
     cov_tr_in = jnp.concatenate([Sigma[:, :n], Cu], axis=1)             # cov(x_tr, (x, u))   [q, D]
     m_in = jnp.concatenate([mu[:n], Mu])
     s_in = jnp.concatenate([cov_tr_in[:n], jnp.concatenate([Cu[:n].T, Su], axis=1)], axis=0)
-    M_d, S_d, V = gp_moments(problem.factors, m_in, s_in, weights)      # V = inv(s_in) cov((x,u), Delta)
+    P = problem.P                                                       # GP input z = P (x, u)
+    M_d, S_d, V_z = gp_moments(problem.factors, P @ m_in, P @ s_in @ P.T, weights)
+    V = P.T @ V_z                                                       # inv(s_in) cov((x,u), Delta)
     cov_tr_d = cov_tr_in @ V                                            # cov(x_tr, Delta)    [q, n]
     # x' = x + Delta + w
     mean_x = mu[:n] + M_d
@@ -135,6 +140,9 @@ def _compiled(policy: Policy, cost: StageCost, n: int, H: int, kind: str) -> Any
         moments, expected = policy.jax_moments, cost.jax_expected
 
         def total(theta: jax.Array, belief0: Belief, problem: Problem) -> jax.Array:
+            if belief0.mean.ndim == 2:  # a mixture of start beliefs with equal weights: the mean of the V's
+                costs = jax.vmap(lambda b: _rollout(moments, expected, n, H, theta, b, problem)[0])(belief0)
+                return jnp.sum(costs) / belief0.mean.shape[0]
             return jnp.sum(_rollout(moments, expected, n, H, theta, belief0, problem)[0])
 
         if kind == "value_and_grad":
@@ -149,8 +157,9 @@ def _compiled(policy: Policy, cost: StageCost, n: int, H: int, kind: str) -> Any
 
 def _problem(model: Any, reference: LinearReference, Hr: int) -> Problem:
     gp: GPModel = getattr(model, "gp", model)
+    P = model.input_map if hasattr(model, "input_map") else np.eye(gp.D)
     A_r, B_r, _ = reference.augment(Hr)
-    return Problem(gp.factors, jnp.asarray(A_r), jnp.asarray(B_r))
+    return Problem(gp.factors, jnp.asarray(P), jnp.asarray(A_r), jnp.asarray(B_r))
 
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
@@ -164,9 +173,10 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
     if not isinstance(gp, GPModel):
         raise TypeError(f"model must be a DynamicsModel or GPModel, got {type(model).__name__}")
     n = gp.E
-    if gp.D != n + policy.m:
-        raise ValueError(f"the GP maps (x, u) of size {gp.D} to {gp.E} outputs, but the policy has m = "
-                         f"{policy.m}: expected D = n + m = {n + policy.m}")
+    n_in = len(getattr(model, "state_inputs", range(n)))
+    if gp.D != n_in + policy.m:
+        raise ValueError(f"the GP maps {gp.D} inputs to {gp.E} outputs, but the policy has m = {policy.m}: "
+                         f"expected D = n + m = {n_in + policy.m} (n = {n_in} states seen by the GP)")
     if reference.n != n:
         raise ValueError(f"reference.S maps to {reference.n} states, the model has n = {n}")
     q = policy.q
@@ -175,8 +185,15 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
     Hr = (q - n) // reference.p
     if cost.dim != q:
         raise ValueError(f"cost acts on {cost.dim} variables, the augmented state has q = {q}")
-    mean0 = as_vector("mean0", mean0, q)
-    cov0 = as_psd("cov0", cov0, q)
+    mean0, cov0 = np.asarray(mean0, dtype=float), np.asarray(cov0, dtype=float)
+    if mean0.ndim == 2:  # a batch of start beliefs
+        if cov0.ndim != 3 or cov0.shape[0] != mean0.shape[0]:
+            raise ValueError(f"with a batch of start means [B, q] = {list(mean0.shape)}, cov0 must be [B, q, q], "
+                             f"got {list(cov0.shape)}")
+        mean0 = np.stack([as_vector(f"mean0[{b}]", mu, q) for b, mu in enumerate(mean0)])
+        cov0 = np.stack([as_psd(f"cov0[{b}]", c, q) for b, c in enumerate(cov0)])
+    else:
+        mean0, cov0 = as_vector("mean0", mean0, q), as_psd("cov0", cov0, q)
     return n, Hr, mean0, cov0, positive_int("H", H)
 
 
@@ -194,9 +211,10 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
     cost : SaturatingCost or TipTrackingCost
         Stage cost on the augmented state with an analytic expectation, e.g.
         :func:`gptrack_ctrl.costs.tracking_cost` (the paper's) or :class:`~gptrack_ctrl.costs.TipTrackingCost`.
-    mean0 : array_like [q]
-    cov0 : array_like [q, q]
-        Initial belief over ``x_tr``.
+    mean0 : array_like [q] or [B, q]
+    cov0 : array_like [q, q] or [B, q, q]
+        Initial belief over ``x_tr``; a batch of ``B`` beliefs is an equally weighted Gaussian mixture, and
+        ``V`` is then the mean of the ``B`` components' costs (each propagated on its own).
     H : int
         Prediction horizon in steps.
     grad : bool
@@ -234,6 +252,8 @@ def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, c
         ``E[c(x_tr_k)]``, ``k = 1 .. H``.
     """
     n, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
+    if mean0.ndim != 1:
+        raise ValueError("predict_trajectory takes one start belief, mean0 [q] and cov0 [q, q]")
     with jax.enable_x64(True), single_threaded_blas():
         problem = _problem(model, reference, Hr)
         costs, beliefs = _compiled(policy, cost, n, H, "trajectory")(

@@ -85,7 +85,7 @@ class LinearReference:
 
     # ------------------------------------------------------------------ presets
     @classmethod
-    def first_order(cls, a: float, std: float, S: object) -> LinearReference:
+    def first_order(cls, a: float, std: float, S: object, start: str = "rest") -> LinearReference:
         r"""First-order filtered white noise :math:`r_{k+1} = a r_k + \sigma\sqrt{1-a^2}\, n_k`.
 
         Parameters
@@ -93,16 +93,40 @@ class LinearReference:
         a : float
             Pole, ``0 <= |a| < 1``.
         std : float
-            Stationary standard deviation :math:`\sigma > 0`; ``r_0`` is drawn from the stationary law.
+            Stationary standard deviation :math:`\sigma > 0`.
         S : array_like [n, 1]
             Map from the scalar reference to a state reference.
+        start : {"rest", "stationary"}
+            Law of ``r_0``. ``"rest"`` (default): ``r_0 = 0``, so a reference starts where a cart at rest is
+            and then follows the filter. ``"stationary"``: ``r_0 ~ N(0, std^2)``, a random initial step.
+
+        Examples
+        --------
+        >>> ref = LinearReference.first_order(0.98, 0.6, [[1.0], [0.0]])
+        >>> float(ref.cov0[0, 0]), float(ref.stationary().cov0[0, 0])
+        (0.0, 0.36)
         """
         if not (np.isfinite(a) and abs(a) < 1):
             raise ValueError(f"a must satisfy |a| < 1 for a stationary first-order reference, got {a}")
         if not (np.isfinite(std) and std > 0):
             raise ValueError(f"std must be positive, got {std}")
+        if start not in ("rest", "stationary"):
+            raise ValueError(f"start must be 'rest' or 'stationary', got {start!r}")
         return cls([[a]], [[std * np.sqrt(1.0 - a * a)]], np.asarray(S, dtype=float).reshape(-1, 1),
-                   cov0=[[std * std]])
+                   cov0=[[std * std if start == "stationary" else 0.0]])
+
+    def stationary(self) -> LinearReference:
+        """The same filter with ``r_0`` drawn from its stationary law ``N(0, Sigma)``.
+
+        Raises
+        ------
+        ValueError
+            If the filter has no stationary law (poles on the unit circle).
+        """
+        cov = self.stationary_cov()
+        if cov is None:
+            raise ValueError("this reference filter has no stationary distribution (spectral radius of A_f >= 1)")
+        return LinearReference(self.A_f, self.B_f, self.S, np.zeros(self.p), cov)
 
     @classmethod
     def sinusoid(cls, omega: float, dt: float, amplitude_std: float, S: object) -> LinearReference:
@@ -238,7 +262,7 @@ class LinearReference:
 
 
 def cart_position_map(n: int, p: int = 1) -> np.ndarray:
-    """``S`` that lets the first reference coordinate move the cart position (DESIGN §4: ``S = e_1``).
+    """``S`` that lets the first reference coordinate move the cart position (``S = e_1``).
 
     Returns
     -------

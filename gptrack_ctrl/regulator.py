@@ -1,6 +1,6 @@
 r"""The GP self-tuning regulator (Hall, Rasmussen & Maciejowski 2011) and the controller it produces.
 
-Learning loop (DESIGN §4): random-input interaction -> fit the GP dynamics model -> optimise the policy on the
+Learning loop: random-input interaction -> fit the GP dynamics model -> optimise the policy on the
 analytic expected H-step cost (warm-started from the last policy) -> run it on the true plant against a
 freshly sampled reference -> add the data -> repeat.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,15 +25,17 @@ from .lq import design_lq_tracker
 from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import LinearPolicy, QuadraticPolicy, policy_from_dict
+from .propagate import long_term_cost
 from .reference import LinearReference, augmented_state
 from .simulate import TipCost, Trajectory, simulate
 
 _FORMAT_VERSION = 1
 
-#: the paper's protocol per plant (DESIGN §5): prediction horizon in s, default policy
+#: per plant: the paper's prediction horizon (s) and policy, and the states the GP sees (a cart's dynamics
+#: do not depend on where on the track it is, so its position is left out)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "linear"},
-    DoubleCartPole: {"horizon": 5.0, "policy": "quadratic"},
+    CartPole: {"horizon": 3.0, "policy": "linear", "state_inputs": (1, 2, 3)},
+    DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5)},
 }
 
 
@@ -125,15 +127,27 @@ class SelfTuningRegulator:
     """GP self-tuning regulator: learns a reference tracker from a few seconds of interaction.
 
     Constructed with only ``(plant, reference, Hr)`` and fitted with only ``rng`` it follows the paper's
-    protocol for that plant (DESIGN §5): 6 s of uniform random inputs, then per iteration a GP fit, a policy
-    search on the expected cost over ``horizon`` seconds, and a 3 s rollout against a freshly sampled
-    reference; 8 iterations give the paper's 30 s budget on the cart-pole.
+    protocol for that plant: 6 s of uniform random inputs in ``±u_max``, then per iteration a GP fit, a policy
+    search on the expected cost over ``horizon`` seconds, and a 3 s rollout on the true plant; 8 iterations give
+    the paper's 30 s budget on the cart-pole (3 s horizon, linear policy; the double cart-pole: 5 s, quadratic).
+
+    Three choices make the learning reliable, each measured on the cart-pole (see the README):
+
+    - the random inputs come as ``initial_episodes`` short episodes, each from near upright, so the first model
+      knows the regime it must control (one 6 s run of random inputs spins the pole and leaves the cart tens of
+      metres away);
+    - the policy search starts from, and the rollouts track references drawn from, the reference's stationary
+      law (``train_start="stationary"``): the training distribution then covers large tracking errors as well
+      as small ones, and the policy found is one that keeps the pole up in long tracking runs;
+    - the GP does not see the cart position (``state_inputs``): a cart's dynamics do not depend on where it is
+      on the track.
 
     Parameters
     ----------
     plant : Plant
         The true plant (only its ``step``, ``dt``, ``u_max``, ``tracking_output`` are used for learning).
     reference : LinearReference
+        The reference class to track (its filter; its own initial law is what ``train_start="rest"`` uses).
     Hr : int
         Preview samples.
     policy : {"linear", "quadratic"}, optional
@@ -149,7 +163,9 @@ class SelfTuningRegulator:
     sigma_c : float
         Width of the named costs (m).
     initial_seconds : float
-        Length of the random-input interaction.
+        Total length of the random-input interaction.
+    initial_episodes : int
+        Number of episodes it is split into, each starting from ``x ~ N(0, x0_std^2 I)``.
     rollout_seconds : float
         Length of each learning rollout.
     warm_start : {None, "lq"}
@@ -157,6 +173,17 @@ class SelfTuningRegulator:
         plant's linearisation (uses the plant model); ``None`` from a small random policy.
     x0_std : float
         Std of the initial state (about upright), for the rollouts and the initial belief.
+    train_start : {"stationary", "rest", "mixture"}
+        Law of the training references and of the preview in the start belief: the stationary law (default),
+        the reference's own initial law, or an equal mixture of the two (rollouts alternate, and the expected
+        cost is averaged over both start beliefs). References without a stationary law use their own.
+    state_inputs : "auto", None or sequence of int
+        States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
+        all states.
+    model_lq_R : sequence of float
+        Input weights of extra policy-search starts: LQ trackers designed on the GP model's own linearisation
+        (:meth:`model_lq_policies`); the best by expected cost is searched from beside the current policy.
+        Empty (default): none.
     gp_restarts, opt_maxiter, opt_restarts : int
         GP training restarts, L-BFGS-B iterations and restarts of the policy search.
     progress : bool
@@ -176,8 +203,10 @@ class SelfTuningRegulator:
 
     def __init__(self, plant: Plant, reference: LinearReference, Hr: int, *, policy: str | None = None,
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
-                 initial_seconds: float = 6.0, rollout_seconds: float = 3.0, warm_start: str | None = None,
-                 x0_std: float = 0.1, gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
+                 initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
+                 warm_start: str | None = None, x0_std: float = 0.1, train_start: str = "stationary",
+                 state_inputs: Any = "auto", model_lq_R: Any = (), gp_restarts: int = 1,
+                 opt_maxiter: int = 100, opt_restarts: int = 0,
                  progress: bool = True) -> None:
         if not isinstance(plant, Plant):
             raise TypeError(f"plant must be a Plant, got {type(plant).__name__}")
@@ -210,7 +239,24 @@ class SelfTuningRegulator:
         self._score = TipCost(plant, reference.S, sigma_c)  # realised cost: what evaluate() scores
         if self.cost.dim != self.q:
             raise ValueError(f"cost acts on {self.cost.dim} variables, the augmented state has q = {self.q}")
+        if train_start not in ("stationary", "rest", "mixture"):
+            raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
+        stationary = None if reference.marginally_stable else reference.stationary()
+        if stationary is None:
+            train_start = "rest"  # no stationary law: the reference's own initial law is the training law
+        self.train_start = train_start
+        self.train_references = {"rest": [reference], "stationary": [stationary],
+                                 "mixture": [reference, stationary]}[train_start]
+        self.state_inputs = paper.get("state_inputs") if isinstance(state_inputs, str) and state_inputs == "auto" \
+            else state_inputs
+        self.model_lq_R = np.asarray(model_lq_R if model_lq_R is not None else [], dtype=float).ravel()
+        if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
+            raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
+        self.initial_episodes = positive_int("initial_episodes", initial_episodes)
         self.initial_steps = max(1, round(initial_seconds / plant.dt))
+        if self.initial_episodes > self.initial_steps:
+            raise ValueError(f"initial_episodes = {initial_episodes} exceeds the {self.initial_steps} steps of "
+                             f"initial_seconds = {initial_seconds}")
         self.rollout_steps = max(1, round(rollout_seconds / plant.dt))
         self.x0_std = float(x0_std)
         self.gp_restarts = positive_int("gp_restarts", gp_restarts, minimum=0)
@@ -225,13 +271,20 @@ class SelfTuningRegulator:
 
     # ------------------------------------------------------------------ beliefs and policies
     def initial_belief(self) -> tuple[np.ndarray, np.ndarray]:
-        """Initial belief over ``x_tr``: ``x ~ N(0, x0_std^2 I)``, preview from the reference's law."""
-        mean_r, cov_r = self.reference.preview_moments(self.Hr)
-        n = self.plant.n
-        mean, cov = np.zeros(self.q), np.zeros((self.q, self.q))
-        mean[n:], cov[n:, n:] = mean_r, cov_r
-        cov[:n, :n] = self.x0_std**2 * np.eye(n)
-        return mean, cov
+        """Start belief(s) of the policy search over ``x_tr``.
+
+        ``x ~ N(0, x0_std^2 I)`` and the preview from the law of each training reference: ``mean`` [q] and
+        ``cov`` [q, q] for one, ``[B, q]`` and ``[B, q, q]`` for the ``"mixture"`` (rest and stationary).
+        """
+        n, means, covs = self.plant.n, [], []
+        for ref in self.train_references:
+            mean_r, cov_r = ref.preview_moments(self.Hr)
+            mean, cov = np.zeros(self.q), np.zeros((self.q, self.q))
+            mean[n:], cov[n:, n:] = mean_r, cov_r
+            cov[:n, :n] = self.x0_std**2 * np.eye(n)
+            means.append(mean)
+            covs.append(cov)
+        return (means[0], covs[0]) if len(means) == 1 else (np.stack(means), np.stack(covs))
 
     def _initial_policy(self, rng: np.random.Generator) -> LinearPolicy | QuadraticPolicy:
         u_max = np.full(self.plant.m, self.plant.u_max)
@@ -252,15 +305,17 @@ class SelfTuningRegulator:
         return LearnedTracker(self._policy, n=self.plant.n, p=self.reference.p, Hr=self.Hr)
 
     # ------------------------------------------------------------------ interaction
-    def _rollout(self, ctrl: Any, T: int, rng: np.random.Generator) -> Trajectory:
-        r = self.reference.sample(T + ctrl.Hr - 1, rng)  # T steps for a controller previewing ctrl.Hr samples
+    def _rollout(self, ctrl: Any, T: int, rng: np.random.Generator, index: int = 0) -> Trajectory:
+        """``T`` steps on the true plant against a reference of the training law number ``index`` (cyclic)."""
+        reference = self.train_references[index % len(self.train_references)]
+        r = reference.sample(T + ctrl.Hr - 1, rng)  # T steps for a controller previewing ctrl.Hr
         x0 = self.x0_std * rng.standard_normal(self.plant.n)
         return simulate(self.plant, ctrl, r, x0, rng, cost=self._score)
 
     def _fit_model(self, rng: np.random.Generator) -> DynamicsModel:
         states = [t.x for t in self.rollouts]
         inputs = [t.u for t in self.rollouts]
-        return DynamicsModel.fit(states, inputs, restarts=self.gp_restarts, rng=rng)
+        return DynamicsModel.fit(states, inputs, restarts=self.gp_restarts, rng=rng, state_inputs=self.state_inputs)
 
     def fit(self, iterations: int = 8, rng: np.random.Generator | None = None) -> SelfTuningRegulator:
         """Run the learning loop.
@@ -272,6 +327,11 @@ class SelfTuningRegulator:
         rng : numpy.random.Generator
             The only source of randomness: the same seed gives the same controller.
 
+        Notes
+        -----
+        Iteration 0 of :attr:`history` records the random-input episodes (its realised cost is the average
+        stage cost over all of them); :attr:`rollouts` holds the episodes first, then one rollout per iteration.
+
         Returns
         -------
         self
@@ -281,9 +341,10 @@ class SelfTuningRegulator:
         self.history, self.rollouts = [], []
         random_inputs = _RandomInputs(self.plant, rng)
         t0 = time.perf_counter()
-        traj = self._rollout(random_inputs, self.initial_steps, rng)
-        self.rollouts.append(traj)
-        self.history.append(IterationRecord(0, 0, float("nan"), traj.average_cost, 0.0, 0.0))
+        lengths = np.diff(np.linspace(0, self.initial_steps, self.initial_episodes + 1).round().astype(int))
+        self.rollouts = [self._rollout(random_inputs, int(T), rng, i) for i, T in enumerate(lengths)]
+        realised = float(np.mean(np.concatenate([t.cost for t in self.rollouts])))
+        self.history.append(IterationRecord(0, 0, float("nan"), realised, 0.0, 0.0))
         self._policy = self._initial_policy(rng)
         mean0, cov0 = self.initial_belief()
         bar = tqdm(range(1, iterations + 1), desc="self-tuning", disable=not self.progress)
@@ -306,7 +367,7 @@ class SelfTuningRegulator:
                 fallback = True
             else:
                 self._policy, predicted = result.policy, result.value / self.H
-            traj = self._rollout(self.controller, self.rollout_steps, rng)
+            traj = self._rollout(self.controller, self.rollout_steps, rng, it)
             self.rollouts.append(traj)
             self.history.append(IterationRecord(it, n_data, predicted, traj.average_cost, t_gp,
                                                 0.0 if result is None else result.seconds, fallback))
@@ -314,15 +375,56 @@ class SelfTuningRegulator:
         self.fit_seconds = time.perf_counter() - t0
         return self
 
+    def model_lq_policies(self) -> list[LinearPolicy | QuadraticPolicy]:
+        """Small-signal LQ trackers designed on the GP model's own linearisation, one per ``model_lq_R``.
+
+        The LQ problem is the tracking problem of the cost, ``Q = c^T c`` on the tracking error, on
+        :meth:`DynamicsModel.linearize` about upright: a start for the policy search that uses the data only.
+        Weights whose design fails (the linearisation not stabilisable) are skipped.
+        """
+        if self.model is None or self.model_lq_R.size == 0:
+            return []
+        c = self.plant.tracking_output
+        sys = self.model.linearize(dt=self.plant.dt)
+        out = []
+        for R in self.model_lq_R:
+            try:
+                lq = design_lq_tracker(sys, self.Hr, Q=np.outer(c, c), R=R * np.eye(self.plant.m),
+                                       reference=self.reference, horizon=self.H, u_max=self.plant.u_max)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            linear = LinearPolicy.from_lq(lq)
+            out.append(linear if self.policy_kind == "linear" else QuadraticPolicy.from_linear(linear))
+        return out
+
     def _improve(self, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator) -> OptimizationResult | None:
-        try:
-            return optimize_policy(self._policy, self.model, self.reference, self.cost, mean0, cov0, self.H,
-                                   maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
-                                   progress=self.progress)
-        except FloatingPointError as exc:
-            warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
-                          PolicyOptimizationWarning, stacklevel=3)
-            return None
+        """Policy search from the current policy and from the best model-LQ start; the lower cost wins."""
+        starts = [self._policy]
+        candidates = self.model_lq_policies()
+        if candidates:
+            values = []
+            for p in candidates:
+                try:
+                    values.append(long_term_cost(p, self.model, self.reference, self.cost, mean0, cov0, self.H))
+                except FloatingPointError:
+                    values.append(np.inf)
+            if np.isfinite(min(values)):
+                starts.append(candidates[int(np.argmin(values))])
+        best = None
+        for start in starts:
+            try:
+                result = optimize_policy(start, self.model, self.reference, self.cost, mean0, cov0, self.H,
+                                         maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
+                                         progress=self.progress)
+            except FloatingPointError as exc:
+                warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
+                              PolicyOptimizationWarning, stacklevel=3)
+                continue
+            if best is None or result.value < best.value:
+                best = result if best is None else replace(result, seconds=result.seconds + best.seconds)
+            else:
+                best = replace(best, seconds=best.seconds + result.seconds)
+        return best
 
     def history_table(self) -> str:
         """The learning history as Markdown."""

@@ -8,7 +8,7 @@ The stage cost is a function of ``[x; r_k]`` (state and current reference sample
 :class:`TipCost`, is the saturating cost of the exact Euclidean distance ``d`` from the tracked tip to the
 reference point (the tip position of the upright plant at state ``S r_k``; Hall et al. 2011, Fig. 6):
 ``c = 1 - exp(-d^2 / (2 sigma_c^2))`` with ``sigma_c = 0.25``. Near upright ``d`` is the tip x-error
-``c_tip @ (x - S r_k)`` that the learned controller's quadratic-form cost uses (DESIGN §4); unlike that
+``c_tip @ (x - S r_k)`` that the learned controller's quadratic-form cost uses; unlike that
 approximation, a fallen pole is far from the reference point.
 """
 
@@ -207,11 +207,14 @@ class EvaluationTable:
         Average stage cost of each rollout.
     T : int
         Rollout length in steps.
+    fell : ndarray [n_controllers, n_trajectories] of bool
+        Whether a link angle left ``|theta| <= pi/2`` in that rollout (a dropped pole).
     """
 
     names: list[str]
     costs: np.ndarray
     T: int
+    fell: np.ndarray
     trajectories: dict[str, list[Trajectory]] = field(default_factory=dict, repr=False)
 
     @property
@@ -225,13 +228,20 @@ class EvaluationTable:
         n = self.costs.shape[1]
         return self.costs.std(axis=1, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(len(self.names))
 
+    @property
+    def falls(self) -> np.ndarray:
+        """Number of rollouts with a dropped pole per controller."""
+        return self.fell.sum(axis=1)
+
     def __getitem__(self, name: str) -> float:
         return float(self.mean[self.names.index(name)])
 
     def to_markdown(self) -> str:
         """The table as Markdown: controller, mean average stage cost, standard error."""
-        rows = ["| controller | average stage cost | std. error |", "|---|---|---|"]
-        rows += [f"| {n} | {m:.4f} | {s:.4f} |" for n, m, s in zip(self.names, self.mean, self.stderr)]
+        rows = ["| controller | average stage cost | std. error | falls |", "|---|---|---|---|"]
+        n_runs = self.costs.shape[1]
+        rows += [f"| {n} | {m:.4f} | {s:.4f} | {f}/{n_runs} |"
+                 for n, m, s, f in zip(self.names, self.mean, self.stderr, self.falls)]
         return "\n".join(rows)
 
     def __str__(self) -> str:
@@ -250,7 +260,7 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
     plant : Plant
     reference : LinearReference
     n_trajectories : int
-        Number of sampled references (DESIGN §5: 20).
+        Number of sampled references (20 in the paper's Fig. 7).
     T : int
         Rollout length in steps (30 s on the cart-pole: ``round(30 / plant.dt)``).
     rng : numpy.random.Generator
@@ -280,6 +290,7 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
     cost = default_cost(plant, reference.S) if cost is None else cost
     Hr_max = max(positive_int(f"{name}.Hr", getattr(c, "Hr", 1)) for name, c in named.items())
     costs = np.empty((len(named), n_trajectories))
+    fell = np.zeros((len(named), n_trajectories), dtype=bool)
     kept: dict[str, list[Trajectory]] = {name: [] for name in named}
     for i in tqdm(range(n_trajectories), desc="evaluate", disable=not progress, leave=False):
         ref_seed, seed = (int(s) for s in rng.integers(2**63 - 1, size=2))
@@ -288,9 +299,10 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
         for j, (name, c) in enumerate(named.items()):
             traj = simulate(plant, c, r[: T + c.Hr - 1], x0, np.random.default_rng(seed), cost=cost)
             costs[j, i] = traj.average_cost
+            fell[j, i] = plant.fell(traj.x)
             if keep_trajectories:
                 kept[name].append(traj)
-    return EvaluationTable(list(named), costs, T, kept if keep_trajectories else {})
+    return EvaluationTable(list(named), costs, T, fell, kept if keep_trajectories else {})
 
 
 def tracking_error(traj: Trajectory, plant: Plant, S: Any = None) -> np.ndarray:

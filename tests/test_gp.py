@@ -396,3 +396,48 @@ def test_dynamics_model_pairs_fit_and_save(tmp_path) -> None:
         GPModel.load(path)
     with pytest.raises(ValueError, match=r"inputs_list\[1\] must have shape \[15, 1\]"):
         training_pairs(states, [inputs[0], inputs[1][:10], inputs[2]])
+
+
+def test_dynamics_model_without_the_cart_position_and_its_linearisation(tmp_path) -> None:
+    from gptrack_ctrl.plants import CartPole
+
+    plant, rng = CartPole(), np.random.default_rng(8)
+    states, inputs = [], []
+    for _ in range(6):
+        x = [rng.normal(0, 0.1, 4)]
+        u = rng.uniform(-4, 4, (8, 1))
+        for k in range(8):
+            x.append(plant.step(x[-1], u[k]))
+        states.append(np.array(x))
+        inputs.append(u)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", GPOptimizationWarning)
+        dyn = DynamicsModel.fit(states, inputs, restarts=0, maxiter=200, state_inputs=[1, 2, 3])
+    assert dyn.gp.D == 4 and dyn.state_inputs.tolist() == [1, 2, 3]
+    np.testing.assert_array_equal(dyn.input_map, np.eye(5)[[1, 2, 3, 4]])
+    # the prediction of x' - x does not depend on where the cart is
+    x, u = states[2][3], inputs[2][3]
+    m0, v0 = dyn.predict(x, u)
+    m1, v1 = dyn.predict(x + np.array([5.0, 0, 0, 0]), u)
+    np.testing.assert_allclose(m1 - m0, [5.0, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(v1, v0, atol=1e-12)
+    # linearize: exact Jacobians of the GP mean, against central differences of predict
+    sys = dyn.linearize(dt=plant.dt)
+    assert sys.dt == plant.dt and sys.A.shape == (4, 4) and sys.B.shape == (4, 1)
+    h, z = 1e-5, np.zeros(4)
+    fd_A = np.column_stack([(dyn.predict(z + h * e, [0.0])[0] - dyn.predict(z - h * e, [0.0])[0]) / (2 * h)
+                            for e in np.eye(4)])
+    fd_B = (dyn.predict(z, [h])[0] - dyn.predict(z, [-h])[0]) / (2 * h)
+    np.testing.assert_allclose(sys.A, fd_A, atol=1e-6)
+    np.testing.assert_allclose(sys.B[:, 0], fd_B, atol=1e-6)
+    # ... and close to the plant's exact linearisation where the data are (near upright)
+    true = plant.linearize()
+    assert np.abs(sys.B - true.B).max() < 0.05
+    assert np.abs(sys.A[:, 1] - true.A[:, 1]).max() < 0.1
+    again = DynamicsModel.load(dyn.save(tmp_path / "dyn"))
+    assert again.state_inputs.tolist() == [1, 2, 3]
+    np.testing.assert_array_equal(again.predict(x, u)[0], m0)
+    with pytest.raises(ValueError, match="distinct indices"):
+        DynamicsModel(dyn.gp, 4, 1, state_inputs=[1, 1, 3])
+    with pytest.raises(ValueError, match="2 states"):
+        DynamicsModel(dyn.gp, 4, 1, state_inputs=[1, 2])

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from gptrack_ctrl.costs import SaturatingCost, tracking_cost
+from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.gp import GPModel
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
 from gptrack_ctrl.propagate import long_term_cost, one_step, predict_trajectory
@@ -34,14 +35,17 @@ def make_policy(kind, rng):
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
 
 
-def sample_step(gp, ref, policy, mean, cov, n_samples, rng):
-    """Monte Carlo of one step from the joint Gaussian of (x_tr, u) that the step forms."""
+def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None):
+    """Monte Carlo of one step from the joint Gaussian of (x_tr, u) that the step forms.
+
+    The GP sees the states ``state_inputs`` (all by default) and the input.
+    """
     Mu, Su, Cu = policy.moments(mean, cov)
     jm = np.concatenate([mean, Mu])
     jc = np.block([[cov, Cu], [Cu.T, Su]])
     z = rng.multivariate_normal(jm, jc, n_samples, method="eigh")
     x, xr, u = z[:, :N_STATE], z[:, N_STATE:Q_DIM], z[:, Q_DIM:]
-    fm, fv = gp.predict(np.column_stack([x, u]))
+    fm, fv = gp.predict(np.column_stack([x if state_inputs is None else x[:, state_inputs], u]))
     delta = fm + np.sqrt(fv + gp.noise_std**2) * rng.standard_normal(fm.shape)
     A_r, B_r, _ = ref.augment(HR)
     xr_next = xr @ A_r.T + rng.standard_normal((n_samples, B_r.shape[1])) @ B_r.T
@@ -64,6 +68,42 @@ def test_one_step_against_monte_carlo(problem, kind):
     np.testing.assert_array_less(np.abs(mc_cov - S1), 5 * se_cov + 1e-4)
     # all blocks are non-trivial, in particular the state-reference cross-covariance
     assert np.min(np.abs(S1[:N_STATE, N_STATE:])) > 10 * np.max(se_cov)
+
+
+def test_one_step_with_a_gp_that_sees_only_some_states_against_monte_carlo(problem):
+    """A model that leaves state 0 out of the GP inputs: V = P^T V_z carries cov((x, u), Delta) back."""
+    _, ref, mean, cov = problem
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-1.5, 1.5, (40, 2))                                  # (x_1, u)
+    Y = np.column_stack([0.3 * np.sin(2 * X[:, 0]) + 0.4 * X[:, 1], 0.4 * np.cos(X[:, 0] + X[:, 1])])
+    gp = GPModel(X, Y, lengthscales=[[0.8, 1.0], [1.1, 0.9]], signal_std=[0.4, 0.5], noise_std=[0.05, 0.08])
+    model = DynamicsModel(gp, N_STATE, N_INPUT, state_inputs=[1])
+    policy = make_policy("linear", rng)
+    m1, S1 = one_step(policy, model, ref, mean, cov)
+    n = 400_000
+    samples = sample_step(gp, ref, policy, mean, cov, n, rng, state_inputs=[1])
+    mc_mean, mc_cov = samples.mean(0), np.cov(samples.T)
+    np.testing.assert_array_less(np.abs(mc_mean - m1), 5 * np.sqrt(np.diag(mc_cov) / n) + 1e-4)
+    sd = np.sqrt(np.diag(mc_cov))
+    np.testing.assert_array_less(np.abs(mc_cov - S1), 5 * np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n) + 1e-4)
+    # state 0 is not a GP input, yet its covariance with x'_1 changes through Delta's dependence on u
+    assert abs(S1[0, 1] - cov[0, 1]) > 1e-2
+
+
+def test_a_batch_of_start_beliefs_is_the_mean_of_their_costs(problem):
+    gp, ref, mean, cov = problem
+    policy = make_policy("linear", np.random.default_rng(4))
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    mean_b, cov_b = mean + 0.3, 0.5 * cov
+    v1, g1 = long_term_cost(policy, gp, ref, cost, mean, cov, 5, grad=True)
+    v2, g2 = long_term_cost(policy, gp, ref, cost, mean_b, cov_b, 5, grad=True)
+    v, g = long_term_cost(policy, gp, ref, cost, np.stack([mean, mean_b]), np.stack([cov, cov_b]), 5, grad=True)
+    assert v == pytest.approx(0.5 * (v1 + v2), rel=1e-12)
+    np.testing.assert_allclose(g, 0.5 * (g1 + g2), rtol=1e-10, atol=1e-14)
+    with pytest.raises(ValueError, match=r"cov0 must be \[B, q, q\]"):
+        long_term_cost(policy, gp, ref, cost, np.stack([mean, mean_b]), cov, 5)
+    with pytest.raises(ValueError, match="one start belief"):
+        predict_trajectory(policy, gp, ref, cost, np.stack([mean, mean_b]), np.stack([cov, cov_b]), 5)
 
 
 def test_predict_trajectory_consistent_with_long_term_cost(problem):

@@ -7,8 +7,27 @@ from filterpy.kalman import predict as filterpy_predict
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 
 
-def first_order(n=4):
-    return LinearReference.first_order(0.98, 0.6, cart_position_map(n))
+def first_order(n=4, start="stationary"):
+    return LinearReference.first_order(0.98, 0.6, cart_position_map(n), start=start)
+
+
+def test_first_order_starts_at_rest_by_default_then_follows_the_filter():
+    ref = LinearReference.first_order(0.98, 0.6, cart_position_map(4))
+    assert ref.cov0[0, 0] == 0.0 and ref.mean0[0] == 0.0
+    rng = np.random.default_rng(1)
+    draws = np.array([ref.sample(41, rng)[:, 0] for _ in range(4000)])
+    assert np.all(draws[:, 0] == 0.0)
+    # var(r_k) = std^2 (1 - a^(2k)) from rest
+    np.testing.assert_allclose(draws[:, [10, 40]].std(0), 0.6 * np.sqrt(1 - 0.98 ** (2 * np.array([10, 40]))),
+                               rtol=0.05)
+    stationary = ref.stationary()
+    np.testing.assert_allclose(stationary.cov0, [[0.36]])
+    np.testing.assert_array_equal(stationary.A_f, ref.A_f)
+    np.testing.assert_array_equal(stationary.B_f, ref.B_f)
+    with pytest.raises(ValueError, match="start must be"):
+        LinearReference.first_order(0.98, 0.6, cart_position_map(4), start="random")
+    with pytest.raises(ValueError, match="no stationary distribution"):
+        LinearReference.sinusoid(0.8, 0.05, 0.6, cart_position_map(6, 2)).stationary()
 
 
 def test_first_order_sample_std_matches_stationary_std():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gptrack_ctrl.lq import LQTracker
+from gptrack_ctrl.lq import LQTracker, design_lq_tracker
 from gptrack_ctrl.plants import CartPole
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.regulator import LearnedTracker, SelfTuningRegulator, load
@@ -38,6 +38,7 @@ def test_history_is_consistent(fitted):
     for prev, cur in zip(h[1:], h[2:]):
         assert cur.n_data == prev.n_data + fitted.rollout_steps
     assert sum(t.T for t in fitted.rollouts) == fitted.initial_steps + 8 * fitted.rollout_steps
+    assert len(fitted.rollouts) == fitted.initial_episodes + 8 == 16
     assert fitted.initial_steps * CartPole().dt == pytest.approx(6.0) and fitted.H == 20
     assert all(np.isfinite(r.predicted_cost) and 0 <= r.predicted_cost <= 1 for r in h[1:])
     assert all(r.gp_seconds > 0 and r.policy_seconds > 0 for r in h[1:])
@@ -65,9 +66,70 @@ def test_same_seed_same_controller(problem):
     b = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
     np.testing.assert_array_equal(a.controller.policy.params, b.controller.policy.params)
     np.testing.assert_array_equal(a.rollouts[-1].x, b.rollouts[-1].x)
-    assert [t.T for t in a.rollouts] == [a.initial_steps, a.rollout_steps] == [20, 10]  # Hr = 2 does not add steps
+    # 20 random-input steps in 8 short episodes, then one rollout; Hr = 2 does not add steps
+    assert [t.T for t in a.rollouts] == [2, 3, 3, 2, 2, 3, 3, 2, 10] and a.initial_steps == 20
     c = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(6))
     assert not np.array_equal(a.controller.policy.params, c.controller.policy.params)
+
+
+def test_random_inputs_come_as_short_episodes_from_near_upright(fitted):
+    episodes = fitted.rollouts[:fitted.initial_episodes]
+    assert [t.T for t in episodes] == [5] * 8 and sum(t.T for t in episodes) * fitted.plant.dt == pytest.approx(6.0)
+    for t in episodes:
+        assert np.abs(t.x[0]).max() < 0.5                         # each starts near upright, cart at 0
+        assert np.abs(t.x[:, 0]).max() < 5.0                       # and stays on a few metres of track
+    near_upright = np.mean([np.abs(x[2]) < 0.3 for t in episodes for x in t.x[:-1]])
+    assert near_upright > 0.2                                      # one 6 s run gave 2 of 41 states (5 %)
+
+
+def test_training_law_and_start_belief(problem, fitted):
+    plant, ref = problem
+    assert fitted.train_start == "stationary" and fitted.state_inputs == (1, 2, 3)
+    mean, cov = fitted.initial_belief()
+    assert mean.shape == (5,) and cov[4, 4] == pytest.approx(plant.l**2)  # preview from the stationary law
+    mix = SelfTuningRegulator(plant, ref, 2, train_start="mixture", progress=False)
+    mean, cov = mix.initial_belief()
+    assert mean.shape == (2, 6) and cov.shape == (2, 6, 6)
+    assert cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    rest = SelfTuningRegulator(plant, ref, 1, train_start="rest", state_inputs=None, progress=False)
+    assert rest.initial_belief()[1][4, 4] == 0.0 and rest.state_inputs is None
+    with pytest.raises(ValueError, match="train_start must be"):
+        SelfTuningRegulator(plant, ref, 1, train_start="random")
+    with pytest.raises(ValueError, match="initial_episodes"):
+        SelfTuningRegulator(plant, ref, 1, initial_episodes=50)
+
+
+def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
+    plant, ref = problem
+    stc = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
+    assert stc.model_lq_policies() == []                          # no model yet
+    stc.model = fitted.model
+    (policy,) = stc.model_lq_policies()
+    c = plant.tracking_output
+    expected = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=1e-2, reference=ref,
+                                 horizon=stc.H, u_max=plant.u_max)
+    np.testing.assert_allclose(policy.K * plant.u_max, -expected.K)
+    with pytest.raises(ValueError, match="model_lq_R"):
+        SelfTuningRegulator(plant, ref, 1, model_lq_R=[-1.0])
+
+
+@pytest.mark.slow
+def test_no_seed_drops_the_pole_with_a_small_budget(problem):
+    """Regression: learners used to drop the pole on some seeds (one long random-input run, raw cart position
+    in the GP, start belief and rollouts from one law). Three seeds, 6 s + 4 x 3 s of interaction, Hr = 2:
+    none may drop the pole on 10 rest-start references of 30 s, and each must be near the R = 1e-2 LQ tracker."""
+    plant, ref = problem
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), 2, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    controllers = {"LQ": lq}
+    for seed in (0, 1, 2):
+        stc = SelfTuningRegulator(plant, ref, 2, progress=False).fit(iterations=4, rng=np.random.default_rng(seed))
+        controllers[f"seed {seed}"] = stc.controller
+    table = evaluate(controllers, plant, ref, 10, 200, np.random.default_rng(99))
+    assert table.falls.sum() == 0, table.to_markdown()
+    for name in controllers:
+        assert table[name] < 1.15 * table["LQ"], table.to_markdown()
 
 
 def test_bad_inputs_raise(problem):

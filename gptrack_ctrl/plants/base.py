@@ -66,6 +66,16 @@ class Plant(ABC):
         self.n = len(self.state_names)
         self._build()
 
+    @property
+    def angle_indices(self) -> np.ndarray:
+        """Indices of the link angles in the state (``[2, 4, ...]``: each link's angle follows the cart)."""
+        return np.arange(2, self.n, 2)
+
+    def fell(self, states: object) -> bool:
+        """True if any link angle of the state sequence [T, n] leaves ``|theta| <= pi/2`` (a dropped pole)."""
+        x = np.asarray(states, dtype=float).reshape(-1, self.n)
+        return bool(np.any(np.abs(x[:, self.angle_indices]) > np.pi / 2))
+
     # ------------------------------------------------------------------ mechanics, by subclasses
     @abstractmethod
     def _kinetic(self, q: ca.SX, qd: ca.SX) -> ca.SX:

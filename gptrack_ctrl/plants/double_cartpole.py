@@ -45,7 +45,7 @@ from .base import Plant
 
 
 class DoubleCartPole(Plant):
-    """Double cart-pole with two equal links by default (DESIGN §5).
+    """Double cart-pole with two equal links by default (0.5 kg, 0.6 m each).
 
     Parameters
     ----------

@@ -1,0 +1,101 @@
+"""gptrack_ctrl.sweep: one code path for local processes and a Dask cluster."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from gptrack_ctrl.lq import design_lq_tracker
+from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.reference import LinearReference, cart_position_map
+from gptrack_ctrl.sweep import InlineExecutor, TaskError, make_executor, run_tasks
+
+TASKS = [{"Hr": 1, "R": 1e-2}, {"Hr": 3, "R": 1e-1}]
+
+
+def lq_gain(Hr: int, R: float) -> np.ndarray:
+    """Module-level work unit (picklable): the LQ tracking gain of the cart-pole."""
+    plant = CartPole()
+    c = plant.tracking_output
+    reference = LinearReference.first_order(0.98, 0.6, cart_position_map(plant.n))
+    return design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=R, reference=reference, u_max=10.0).K
+
+
+def fail_if_negative(x: int) -> int:
+    if x < 0:
+        raise ValueError("negative input")
+    return x
+
+
+@pytest.fixture(scope="module")
+def expected() -> list[np.ndarray]:
+    return [lq_gain(**t) for t in TASKS]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        yield cluster
+
+
+def _check(results: list[np.ndarray], expected: list[np.ndarray]) -> None:
+    assert len(results) == len(expected)
+    for got, want in zip(results, expected):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_dask_cluster_object(cluster, expected):
+    with make_executor(scheduler=cluster) as ex:
+        _check(run_tasks(lq_gain, TASKS, ex, progress=False), expected)
+
+
+def test_dask_address_and_client(cluster, expected):
+    distributed = pytest.importorskip("distributed")
+    with make_executor(scheduler=cluster.scheduler_address) as ex:
+        _check(run_tasks(lq_gain, TASKS[::-1], ex, progress=False), expected[::-1])
+    with distributed.Client(cluster) as client:
+        with make_executor(scheduler=client) as ex:
+            assert run_tasks(fail_if_negative, [{"x": 1}], ex, progress=False) == [1]
+        assert client.status == "running"  # a client passed in is left open
+
+
+def test_local_processes(expected):
+    seen = []
+    with make_executor(jobs=2) as ex:
+        results = run_tasks(lq_gain, TASKS, ex, progress=False, on_result=lambda i, r: seen.append(i))
+    _check(results, expected)
+    assert sorted(seen) == [0, 1]
+
+
+def test_inline(expected):
+    with make_executor(jobs=1) as ex:
+        assert isinstance(ex, InlineExecutor)
+        _check(run_tasks(lq_gain, TASKS, ex, progress=False), expected)
+
+
+@pytest.mark.parametrize("where", ["inline", "dask"])
+def test_failing_task_names_its_arguments(where, request):
+    kwargs = {"scheduler": request.getfixturevalue("cluster")} if where == "dask" else {"jobs": 1}
+    tasks = [{"x": 1}, {"x": -7}, {"x": 2}]
+    with pytest.raises(TaskError, match=r"task 1 \(x=-7\) failed: ValueError: negative input") as info:
+        with make_executor(**kwargs) as ex:
+            run_tasks(fail_if_negative, tasks, ex, progress=False)
+    assert info.value.task == {"x": -7} and info.value.index == 1
+    assert isinstance(info.value.__cause__, ValueError)
+
+
+def test_missing_distributed_message(monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # makes `import distributed` raise ImportError
+    with pytest.raises(ImportError, match=r'pip install "gptrack-ctrl\[sweep\]"'):
+        with make_executor(scheduler="tcp://127.0.0.1:1"):
+            pass
+
+
+def test_bad_jobs():
+    with pytest.raises(ValueError, match="jobs"):
+        with make_executor(jobs=0):
+            pass
