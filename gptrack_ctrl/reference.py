@@ -115,17 +115,25 @@ class LinearReference:
         return cls([[a]], [[std * np.sqrt(1.0 - a * a)]], np.asarray(S, dtype=float).reshape(-1, 1),
                    cov0=[[std * std if start == "stationary" else 0.0]])
 
-    def stationary(self) -> LinearReference:
+    def stationary(self, scale: float = 1.0) -> LinearReference:
         """The same filter with ``r_0`` drawn from its stationary law ``N(0, Sigma)``.
+
+        Parameters
+        ----------
+        scale : float
+            Scale of the standard deviation of ``r_0``: ``r_0 ~ N(0, scale^2 Sigma)`` (1: the stationary law).
 
         Raises
         ------
         ValueError
             If the filter has no stationary law (poles on the unit circle).
         """
+        if not (np.isfinite(scale) and scale >= 0):
+            raise ValueError(f"scale must be non-negative, got {scale}")
         cov = self.stationary_cov()
         if cov is None:
             raise ValueError("this reference filter has no stationary distribution (spectral radius of A_f >= 1)")
+        cov = scale**2 * cov
         return LinearReference(self.A_f, self.B_f, self.S, np.zeros(self.p), cov)
 
     @classmethod

@@ -177,6 +177,8 @@ class SelfTuningRegulator:
         Law of the training references and of the preview in the start belief: the stationary law (default),
         the reference's own initial law, or an equal mixture of the two (rollouts alternate, and the expected
         cost is averaged over both start beliefs). References without a stationary law use their own.
+    train_spread : float
+        Scale of the standard deviation of the stationary law used for training, ``r_0 ~ N(0, s^2 Sigma)``.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.
@@ -205,6 +207,7 @@ class SelfTuningRegulator:
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float = 0.1, train_start: str = "stationary",
+                 train_spread: float = 1.0,
                  state_inputs: Any = "auto", model_lq_R: Any = (), gp_restarts: int = 1,
                  opt_maxiter: int = 100, opt_restarts: int = 0,
                  progress: bool = True) -> None:
@@ -241,14 +244,19 @@ class SelfTuningRegulator:
             raise ValueError(f"cost acts on {self.cost.dim} variables, the augmented state has q = {self.q}")
         if train_start not in ("stationary", "rest", "mixture"):
             raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
-        stationary = None if reference.marginally_stable else reference.stationary()
+        if not (np.isfinite(train_spread) and train_spread > 0):
+            raise ValueError(f"train_spread must be positive, got {train_spread}")
+        stationary = None if reference.marginally_stable else reference.stationary(train_spread)
         if stationary is None:
             train_start = "rest"  # no stationary law: the reference's own initial law is the training law
         self.train_start = train_start
         self.train_references = {"rest": [reference], "stationary": [stationary],
                                  "mixture": [reference, stationary]}[train_start]
-        self.state_inputs = paper.get("state_inputs") if isinstance(state_inputs, str) and state_inputs == "auto" \
-            else state_inputs
+        if isinstance(state_inputs, str):
+            if state_inputs != "auto":
+                raise ValueError(f"state_inputs must be 'auto', None or state indices, got {state_inputs!r}")
+            state_inputs = paper.get("state_inputs")
+        self.state_inputs = state_inputs
         self.model_lq_R = np.asarray(model_lq_R if model_lq_R is not None else [], dtype=float).ravel()
         if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
             raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
@@ -410,7 +418,7 @@ class SelfTuningRegulator:
                     values.append(np.inf)
             if np.isfinite(min(values)):
                 starts.append(candidates[int(np.argmin(values))])
-        best = None
+        best, seconds = None, 0.0
         for start in starts:
             try:
                 result = optimize_policy(start, self.model, self.reference, self.cost, mean0, cov0, self.H,
@@ -420,11 +428,10 @@ class SelfTuningRegulator:
                 warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)
                 continue
+            seconds += result.seconds
             if best is None or result.value < best.value:
-                best = result if best is None else replace(result, seconds=result.seconds + best.seconds)
-            else:
-                best = replace(best, seconds=best.seconds + result.seconds)
-        return best
+                best = result
+        return None if best is None else replace(best, seconds=seconds)
 
     def history_table(self) -> str:
         """The learning history as Markdown."""

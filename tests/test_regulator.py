@@ -97,6 +97,10 @@ def test_training_law_and_start_belief(problem, fitted):
         SelfTuningRegulator(plant, ref, 1, train_start="random")
     with pytest.raises(ValueError, match="initial_episodes"):
         SelfTuningRegulator(plant, ref, 1, initial_episodes=50)
+    with pytest.raises(ValueError, match="state_inputs must be"):
+        SelfTuningRegulator(plant, ref, 1, state_inputs="all")
+    with pytest.raises(ValueError, match="train_spread"):
+        SelfTuningRegulator(plant, ref, 1, train_spread=0.0)
 
 
 def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):

@@ -1,0 +1,91 @@
+"""Ablation of the learner: each variant changes one setting of the default SelfTuningRegulator.
+
+Every variant is fitted for the same preview horizons and seeds and evaluated on the same references as
+``baselines/figure7.py`` (whose tasks it reuses: a fit or LQ tuning already in the Figure 7 records is not run
+again). The table gives, per variant and Hr, the learned/LQ cost ratio of each seed (LQ: the best-R
+receding-horizon tracker) and the falls on references from rest and on large initial steps.
+
+    python baselines/ablation.py --jobs 2                              # Hr 1 4 7, seeds 0 1 2, all variants
+    python baselines/ablation.py --variants "one random run" --seeds 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from figure7 import _key, build_tasks, load_records, run_record
+
+from gptrack_ctrl.sweep import make_executor, run_tasks
+
+#: one change each from the defaults
+VARIANTS: dict[str, dict] = {
+    "default": {},
+    "one random run": {"initial_episodes": 1},
+    "cart position in the GP": {"state_inputs": None},
+    "train from rest": {"train_start": "rest"},
+    "rest + stationary mixture": {"train_start": "mixture"},
+    "stationary spread 0.5": {"train_spread": 0.5},
+    "horizon 6 s": {"horizon": 6.0},
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--Hr", type=int, nargs="+", default=[1, 4, 7])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None)
+    ap.add_argument("--figure7", default="results/figure7", help="Figure 7 output folder whose records to reuse")
+    ap.add_argument("--out", default="results/ablation")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jsonl = out / "records.jsonl"
+    done = {_key(r["task"]): r for path in (Path(args.figure7) / "records.jsonl", jsonl)
+            for r in load_records(path) if "task" in r}
+    # the Figure 7 defaults for everything but Hr, seeds and the learner's options (linear policy)
+    sweep_args = argparse.Namespace(Hr=[*args.Hr, 7] if max(args.Hr) < 7 else args.Hr, seeds=args.seeds,
+                                    policies=["linear"], iterations=8, n_eval=20, seconds=30.0, eval_seed=12345)
+    per_variant = {name: build_tasks(sweep_args, VARIANTS[name]) for name in args.variants}
+    for name in per_variant:  # only the asked-for Hr (the padding Hr 7 is there for common references)
+        per_variant[name] = [t for t in per_variant[name] if t["kwargs"]["Hr"] in args.Hr]
+    todo = list({_key(t): t for tasks in per_variant.values() for t in tasks if _key(t) not in done}.values())
+    print(f"{len(todo)} tasks to run", flush=True)
+
+    def save(i: int, record: dict) -> None:
+        with jsonl.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    if todo:
+        with make_executor(args.jobs, args.scheduler) as ex:
+            for r in run_tasks(run_record, todo, ex, desc="ablation", on_result=save):
+                done[_key(r["task"])] = r
+    rows = ["| variant | options | " + " | ".join(f"Hr {h}: learned/LQ per seed" for h in args.Hr)
+            + " | falls (rest) | falls (large steps) |", "|---|---|" + "---|" * len(args.Hr) + "---|---|"]
+    lq_by_Hr: dict[int, dict] = {}
+    for name, tasks in per_variant.items():
+        recs = [done[_key(t)] for t in tasks]
+        lq_by_Hr.update({r["Hr"]: r for r in recs if r["kind"] == "lq" and r["horizon"] is not None})
+        learned = sorted((r for r in recs if r["kind"] == "learned"), key=lambda r: r["seed"])
+        cells = []
+        for h in args.Hr:
+            ratios = [r["mean"] / lq_by_Hr[h]["mean"] for r in learned if r["Hr"] == h]
+            cells.append(", ".join(f"{x:.2f}" for x in ratios) + f" (median {np.median(ratios):.2f})")
+        runs = sum(len(r["costs"]) for r in learned)
+        falls = sum(r["falls"] for r in learned)
+        steps = sum(r["stationary_falls"] for r in learned)
+        rows.append(f"| {name} | `{json.dumps(VARIANTS[name])}` | " + " | ".join(cells)
+                    + f" | {falls}/{runs} | {steps}/{runs} |")
+    lq_rows = [f"Hr {h}: LQ H=20 {r['mean']:.4f} (R = {r['R']:.3g}, falls {r['falls']}/{len(r['costs'])}, "
+               f"large steps {r['stationary_falls']}/{len(r['costs'])})" for h, r in sorted(lq_by_Hr.items())]
+    md = "\n".join(rows) + "\n\n" + "; ".join(lq_rows) + "\n"
+    (out / "ablation.md").write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
