@@ -83,7 +83,8 @@ def compare(args: argparse.Namespace) -> int:
     learned.save(out / "learned_tracker.npz")
     lq.save(out / "lq_tracker.npz")
     summary = {"plant": args.plant, "Hr": Hr, "seed": args.seed, "names": table.names,
-               "mean": table.mean.tolist(), "stderr": table.stderr.tolist(), "best_R": sweep.best_R,
+               "mean": table.mean.tolist(), "stderr": table.stderr.tolist(), "falls": table.falls.tolist(),
+               "best_R": sweep.best_R,
                "history": stc.history_dicts(), "fit_seconds": t_learn,
                "total_seconds": time.perf_counter() - t0}
     (out / "compare.json").write_text(json.dumps(summary, indent=2))

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.lq import design_lq_tracker
+from gptrack_ctrl.plants import CartPole, DoubleCartPole
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.simulate import TipCost, ZeroController, evaluate, simulate, tracking_error
 
@@ -90,6 +91,22 @@ def test_evaluate_same_conditions_for_every_controller(setup):
     assert md.splitlines()[0].startswith("| controller") and "| a |" in md
     again = evaluate({"a": ZeroController()}, plant, ref, 3, 15, np.random.default_rng(2))
     np.testing.assert_array_equal(again.costs[0], table.costs[0])
+
+
+def test_evaluate_counts_dropped_poles(setup):
+    plant, ref = setup
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    table = evaluate({"zero": ZeroController(), "LQ": lq}, plant, ref, 3, 40, np.random.default_rng(4),
+                     keep_trajectories=True)
+    for name in ("zero", "LQ"):  # fell = some link angle left |theta| <= pi/2
+        expected = [np.abs(t.x[:, 2]).max() > np.pi / 2 for t in table.trajectories[name]]
+        np.testing.assert_array_equal(table.fell[table.names.index(name)], expected)
+    np.testing.assert_array_equal(table.falls, [3, 0])
+    assert "| zero | " in table.to_markdown() and "| 3/3 |" in table.to_markdown()
+    assert plant.fell([[0, 0, 1.6, 0]]) and not plant.fell([[0, 0, -1.5, 0]])
+    np.testing.assert_array_equal(DoubleCartPole().angle_indices, [2, 4])
 
 
 def test_bad_inputs_raise(setup):
