@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from figure7 import _key, build_tasks, load_records, run_record
+from figure7 import MAX_TASKS_PER_CHILD, _key, build_tasks, load_records, run_record
 
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
@@ -61,7 +61,7 @@ def main() -> None:
             f.write(json.dumps(record) + "\n")
 
     if todo:
-        with make_executor(args.jobs, args.scheduler) as ex:
+        with make_executor(args.jobs, args.scheduler, max_tasks_per_child=MAX_TASKS_PER_CHILD) as ex:
             for r in run_tasks(run_record, todo, ex, desc="ablation", on_result=save):
                 done[_key(r["task"])] = r
     rows = ["| variant | options | " + " | ".join(f"Hr {h}: learned/LQ per seed" for h in args.Hr)

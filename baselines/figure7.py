@@ -52,6 +52,8 @@ LQ_NAMES = ("LQ H=20", "LQ inf")
 POLICIES = ("linear", "quadratic")
 #: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: a worker that has compiled a few dozen JAX shapes can run out of memory (seen in a 54-fit ablation)
+MAX_TASKS_PER_CHILD = 12
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
@@ -343,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     new = []
     if todo:
-        with make_executor(args.jobs, args.scheduler) as ex:
+        with make_executor(args.jobs, args.scheduler, max_tasks_per_child=MAX_TASKS_PER_CHILD) as ex:
             new = run_tasks(run_record, todo, ex, desc="figure 7", on_result=save)
     print(f"sweep took {time.perf_counter() - t0:.0f} s", flush=True)
     by_key = {**done, **{_key(r["task"]): r for r in new}}

@@ -20,6 +20,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import multiprocessing
+import sys
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -86,7 +87,8 @@ def _import_distributed() -> Any:
 
 
 @contextlib.contextmanager
-def make_executor(jobs: int = 2, scheduler: str | Any | None = None) -> Iterator[cf.Executor]:
+def make_executor(jobs: int = 2, scheduler: str | Any | None = None, *,
+                  max_tasks_per_child: int | None = None) -> Iterator[cf.Executor]:
     """Context manager yielding a :class:`concurrent.futures.Executor` for :func:`run_tasks`.
 
     Parameters
@@ -100,6 +102,10 @@ def make_executor(jobs: int = 2, scheduler: str | Any | None = None) -> Iterator
         ``dask.distributed.LocalCluster``. The executor is ``client.get_executor(pure=False)`` (every task
         runs, even two with equal arguments). A client created here is closed on exit; a client passed in is
         left open. Needs ``dask.distributed``, imported only in this case.
+    max_tasks_per_child : int, optional
+        Replace a local worker process after this many tasks (Python >= 3.11; ignored before). Each fit
+        compiles its own JAX functions, and a worker that has compiled a few dozen shapes can run out of
+        memory for more; a fresh worker starts clean at the price of compiling again.
 
     Yields
     ------
@@ -116,8 +122,10 @@ def make_executor(jobs: int = 2, scheduler: str | Any | None = None) -> Iterator
     if scheduler is None:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ValueError(f"jobs must be a positive int, got {jobs!r}")
+        recycle = {"max_tasks_per_child": max_tasks_per_child} \
+            if max_tasks_per_child is not None and sys.version_info >= (3, 11) else {}
         executor: cf.Executor = InlineExecutor() if jobs == 1 else cf.ProcessPoolExecutor(
-            max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+            max_workers=jobs, mp_context=multiprocessing.get_context("spawn"), **recycle)
         client, own_client = None, False
     else:
         distributed = _import_distributed()

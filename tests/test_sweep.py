@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 import numpy as np
@@ -21,6 +22,11 @@ def lq_gain(Hr: int, R: float) -> np.ndarray:
     c = plant.tracking_output
     reference = LinearReference.first_order(0.98, 0.6, cart_position_map(plant.n))
     return design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=R, reference=reference, u_max=10.0).K
+
+
+def worker_pid(k: int) -> int:
+    """Module-level work unit: the id of the process that ran task ``k``."""
+    return os.getpid()
 
 
 def fail_if_negative(x: int) -> int:
@@ -69,6 +75,13 @@ def test_local_processes(expected):
         results = run_tasks(lq_gain, TASKS, ex, progress=False, on_result=lambda i, r: seen.append(i))
     _check(results, expected)
     assert sorted(seen) == [0, 1]
+
+
+@pytest.mark.skipif(sys.version_info < (3, 11), reason="max_tasks_per_child needs Python 3.11")
+def test_local_workers_are_replaced_after_max_tasks_per_child():
+    with make_executor(jobs=2, max_tasks_per_child=1) as ex:
+        pids = run_tasks(worker_pid, [{"k": k} for k in range(3)], ex, progress=False)
+    assert len(set(pids)) == 3 and os.getpid() not in pids
 
 
 def test_inline(expected):
