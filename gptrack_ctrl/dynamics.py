@@ -116,7 +116,7 @@ class DynamicsModel:
         X, Y = training_pairs(states_list, inputs_list)
         n = Y.shape[1]
         m = X.shape[1] - n
-        columns = np.concatenate([_state_inputs(state_inputs, n), n + np.arange(m)])
+        columns = _gp_columns(_state_inputs(state_inputs, n), n, m)
         gp = GPModel.fit(X[:, columns], Y, restarts=restarts, rng=rng, maxiter=maxiter, verbose=verbose,
                          bucket=bucket, init=None if init is None else init.gp)
         return cls(gp, n, m, state_inputs)
@@ -131,8 +131,7 @@ class DynamicsModel:
     @property
     def input_map(self) -> np.ndarray:
         """Selection matrix ``P`` [gp.D, n + m] with ``gp input = P (x, u)``."""
-        columns = np.concatenate([self.state_inputs, self.n + np.arange(self.m)])
-        return np.eye(self.n + self.m)[columns]
+        return np.eye(self.n + self.m)[_gp_columns(self.state_inputs, self.n, self.m)]
 
     @property
     def factors(self) -> GPFactors:
@@ -219,3 +218,8 @@ def _state_inputs(state_inputs: Sequence[int] | None, n: int) -> np.ndarray:
     if idx.min() < 0 or idx.max() >= n or len(set(idx.tolist())) != idx.size:
         raise ValueError(f"state_inputs must be distinct indices in [0, {n}), got {idx.tolist()}")
     return np.sort(idx)
+
+
+def _gp_columns(state_inputs: np.ndarray, n: int, m: int) -> np.ndarray:
+    """Columns of ``(x, u)`` [n + m] that the GP sees: the chosen states, then every input."""
+    return np.concatenate([state_inputs, n + np.arange(m)])

@@ -365,18 +365,24 @@ def test_save_load_round_trip(tmp_path) -> None:
 # ------------------------------------------------------------------------------------------ dynamics
 
 
-def test_dynamics_model_pairs_fit_and_save(tmp_path) -> None:
+def cartpole_rollouts(rng, episodes, T, u_max, noisy):
+    """Random-input rollouts of the cart-pole from near upright: states [T + 1, 4] and inputs [T, 1] each."""
     from gptrack_ctrl.plants import CartPole
 
-    plant, rng = CartPole(), np.random.default_rng(7)
-    states, inputs = [], []
-    for _ in range(3):
+    plant, states, inputs = CartPole(), [], []
+    for _ in range(episodes):
         x = [rng.normal(0, 0.1, 4)]
-        u = rng.uniform(-3, 3, (15, 1))
-        for k in range(15):
-            x.append(plant.step(x[-1], u[k], rng=rng))
+        u = rng.uniform(-u_max, u_max, (T, 1))
+        for k in range(T):
+            x.append(plant.step(x[-1], u[k], rng=rng if noisy else None))
         states.append(np.array(x))
-        inputs.append(u[:, 0] if _ == 0 else u)                # 1-D inputs accepted for m = 1
+        inputs.append(u)
+    return plant, states, inputs
+
+
+def test_dynamics_model_pairs_fit_and_save(tmp_path) -> None:
+    _, states, inputs = cartpole_rollouts(np.random.default_rng(7), 3, 15, 3.0, noisy=True)
+    inputs[0] = inputs[0][:, 0]                                # 1-D inputs accepted for m = 1
     X, Y = training_pairs(states, inputs)
     assert X.shape == (45, 5) and Y.shape == (45, 4)
     np.testing.assert_array_equal(X[16, :4], states[1][1])
@@ -399,17 +405,7 @@ def test_dynamics_model_pairs_fit_and_save(tmp_path) -> None:
 
 
 def test_dynamics_model_without_the_cart_position_and_its_linearisation(tmp_path) -> None:
-    from gptrack_ctrl.plants import CartPole
-
-    plant, rng = CartPole(), np.random.default_rng(8)
-    states, inputs = [], []
-    for _ in range(6):
-        x = [rng.normal(0, 0.1, 4)]
-        u = rng.uniform(-4, 4, (8, 1))
-        for k in range(8):
-            x.append(plant.step(x[-1], u[k]))
-        states.append(np.array(x))
-        inputs.append(u)
+    plant, states, inputs = cartpole_rollouts(np.random.default_rng(8), 6, 8, 4.0, noisy=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", GPOptimizationWarning)
         dyn = DynamicsModel.fit(states, inputs, restarts=0, maxiter=200, state_inputs=[1, 2, 3])
