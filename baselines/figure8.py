@@ -1,76 +1,197 @@
-"""Paper Figure 8: the double cart-pole tracks a sinusoid, learned quadratic policy beside the LQ tracker.
+"""Paper Figure 8: the double cart-pole tracks a sinusoid, learned quadratic policy beside the best LQ tracker.
 
-Reference: sinusoid of 0.8 rad/s with amplitude ~ N(0, l^2) moving the cart; the preview is [position,
-rate] (p = 2, Hr = 1). The LQ tracker is the receding-horizon law (the sinusoid has no infinite-horizon
-solution) on the linearisation; the learned tracker follows the paper's protocol for the double cart-pole
-(quadratic policy, H = 5 s, 6 s of random inputs + 3 s rollouts).
+Protocol: ``DoubleCartPole()`` (dt = 0.05 s, u_max = 10 N); reference ``r(t) = A sin(0.8 t)`` with
+``A ~ N(0, l^2)`` moving the cart, previewed as ``[position, rate]`` (p = 2, Hr = 1); the learned tracker is
+``SelfTuningRegulator(DoubleCartPole(), reference, 1)`` fitted with only a seed (its defaults for this plant);
+the baseline is the best-R receding-horizon LQ tracker (horizon 5 s = 100 steps, R swept on the true plant).
+Every controller runs on the same ``--n-eval`` references of ``--seconds`` s; a fall is
+``|theta1| > pi/2`` or ``|theta2| > pi/2``. The evaluation start is ``x0 ~ N(0, x0_std^2 I)`` (``--x0-std``).
 
-    python baselines/figure8.py                    # paper settings (long: N grows to ~600 GP points)
-    python baselines/figure8.py --iterations 4 --horizon 2.0 --out results/figure8_small
+Each (policy, seed) fit is one task of :mod:`gptrack_ctrl.sweep` (``--jobs`` local processes). Outputs in
+``--out``: ``figure8.json`` (every record), ``figure8.md`` (the tables) and ``figure8.png`` (cart position and
+tip distance against time for the reference, LQ and learned; the learning histories).
+
+    python baselines/figure8.py                                   # quadratic, seeds 0 1 2, the full protocol
+    python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
+    python baselines/figure8.py --nmpc                            # NMPC (best LQ R) as a third controller
+    python baselines/figure8.py --replot                          # redraw from OUT/figure8.json
+    python baselines/figure8.py --seeds 0 --iterations 1 --n-eval 2 --seconds 2 --out /tmp/f8   # smoke test
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from gptrack_ctrl.cli import paper_problem
+from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import tune_lq_tracker
-from gptrack_ctrl.plots import _pyplot, plot_learning_curve, save_figure
+from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
+from gptrack_ctrl.plots import _pyplot, save_figure
 from gptrack_ctrl.regulator import SelfTuningRegulator
-from gptrack_ctrl.simulate import ZeroController, evaluate
+from gptrack_ctrl.simulate import TipCost, Trajectory, evaluate
+from gptrack_ctrl.sweep import make_executor, run_tasks
+
+LQ_HORIZON_SECONDS = 5.0
+LQ_NAME, NMPC_NAME = "LQ H=100", "NMPC H=20"
+NMPC_HORIZON, NMPC_SUBSTEPS = 20, 3
+R_GRID = np.logspace(-3, -1, 9)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--iterations", type=int, default=8)
-    parser.add_argument("--horizon", type=float, default=5.0, help="prediction horizon in s (paper: 5)")
-    parser.add_argument("--policy", choices=["linear", "quadratic"], default="quadratic")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--n-eval", type=int, default=10)
-    parser.add_argument("--seconds", type=float, default=20.0)
-    parser.add_argument("--out", default="results/figure8")
-    args = parser.parse_args()
+def _trajectory_record(traj: Trajectory, plant: Any, S: np.ndarray) -> dict[str, list]:
+    """Time, reference position, cart position and tip-to-reference distance of one rollout."""
+    distance = TipCost(plant, S).distance(np.hstack([traj.x[:-1], traj.r[:, :S.shape[1]]]))
+    return {"time": traj.time[:-1].tolist(), "r": traj.r[:, 0].tolist(), "x": traj.x[:-1, 0].tolist(),
+            "tip_distance": distance.tolist()}
 
+
+def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int,
+              x0_std: float) -> dict[str, Any]:
+    table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
+                     x0_std=x0_std, keep_trajectories=True)
+    return {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
+            "costs": table.costs[0].tolist(),
+            "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
+
+
+def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool) -> dict:
+    """Tune the best-R LQ tracker on the true plant, evaluate it (and NMPC with its R)."""
     plant, reference, Hr = paper_problem("double")
+    T, H = round(seconds / plant.dt), round(LQ_HORIZON_SECONDS / plant.dt)
+    t0 = time.perf_counter()
+    lq, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=R_GRID, horizon=H, n_trajectories=n_eval, T=T,
+                                rng=np.random.default_rng(eval_seed))
+    out = {"kind": "baseline", "best_R": sweep.best_R, "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
+           "seconds": time.perf_counter() - t0,
+           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std)}
+    if nmpc:
+        c = plant.tracking_output
+        ctrl = design_nmpc_tracker(plant, Hr, Q=np.outer(c, c), R=sweep.best_R, reference=reference,
+                                   horizon=NMPC_HORIZON, u_max=plant.u_max, substeps=NMPC_SUBSTEPS)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NMPCSolverWarning)
+            out[NMPC_NAME] = _evaluate(NMPC_NAME, ctrl, plant, reference, n_eval, T, eval_seed, x0_std)
+        out[NMPC_NAME]["solver_failures"] = int(ctrl.failures)
+    return out
+
+
+def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, seconds: float, eval_seed: int,
+                 x0_std: float, options: dict) -> dict:
+    """One fit of the self-tuning regulator on the double cart-pole, evaluated on the common references."""
+    enable_compilation_cache()
+    plant, reference, Hr = paper_problem("double")
+    stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
+    stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
+    name = f"learned {policy}"
+    record = _evaluate(name, stc.controller, plant, reference, n_eval, round(seconds / plant.dt), eval_seed, x0_std)
+    return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
+            "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
+            "n_data": int(stc.history[-1].n_data), **record}
+
+
+def tables(records: list[dict]) -> str:
+    """Markdown: the baseline, every learned fit (cost, falls, fit time), the summary per policy."""
+    base = next(r for r in records if r["kind"] == "baseline")
+    lq = base[LQ_NAME]
+    rows = ["| controller | seed | average stage cost | std. error | falls | / LQ | fit (s) | interaction (s) |",
+            "|---|---|---|---|---|---|---|---|",
+            f"| {LQ_NAME} (R = {base['best_R']:.3g}) | - | {lq['mean']:.4f} | {lq['stderr']:.4f} | "
+            f"{lq['falls']}/{len(lq['costs'])} | 1 | - | - |"]
+    if NMPC_NAME in base:
+        nm = base[NMPC_NAME]
+        rows.append(f"| {NMPC_NAME} | - | {nm['mean']:.4f} | {nm['stderr']:.4f} | {nm['falls']}/{len(nm['costs'])} | "
+                    f"{nm['mean'] / lq['mean']:.2f} | - | - |")
+    learned = sorted((r for r in records if r["kind"] == "learned"), key=lambda r: (r["policy"], r["seed"]))
+    for r in learned:
+        rows.append(f"| learned {r['policy']} | {r['seed']} | {r['mean']:.4f} | {r['stderr']:.4f} | "
+                    f"{r['falls']}/{len(r['costs'])} | {r['mean'] / lq['mean']:.2f} | {r['fit_seconds']:.0f} | "
+                    f"{r['interaction_seconds']:.0f} |")
+    return "\n".join(rows)
+
+
+def plot(records: list[dict], path: Path) -> Path:
+    """Fig. 8 style: cart position and tip distance on the first reference; the learning histories."""
+    plt = _pyplot()
+    base = next(r for r in records if r["kind"] == "baseline")
+    learned = sorted((r for r in records if r["kind"] == "learned"), key=lambda r: (r["policy"], r["seed"]))
+    fig, axes = plt.subplots(1, 3, figsize=(18, 4.5))
+    traj = base[LQ_NAME]["trajectory"]
+    axes[0].plot(traj["time"], traj["r"], "k", lw=2.5, label="reference")
+    lines = [(LQ_NAME, base[LQ_NAME]["trajectory"], "--")]
+    if NMPC_NAME in base:
+        lines.append((NMPC_NAME, base[NMPC_NAME]["trajectory"], ":"))
+    if learned:
+        lines.append((f"learned {learned[0]['policy']} (seed {learned[0]['seed']})", learned[0]["trajectory"], "-"))
+    for label, tr, style in lines:
+        axes[0].plot(tr["time"], tr["x"], style, label=label)
+        axes[1].plot(tr["time"], tr["tip_distance"], style, label=label)
+    axes[0].set(xlabel="time (s)", ylabel="cart x-position (m)",
+                title="Double cart-pole tracking a sinusoid (Hall et al. 2011, Fig. 8)")
+    axes[1].set(xlabel="time (s)", ylabel="tip-to-reference distance (m)", title="Tip distance, same reference")
+    axes[1].set_yscale("log")
+    for ax in axes[:2]:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    for r, color in zip(learned, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        it = [h["iteration"] for h in r["history"]]
+        axes[2].plot(it, [h["realised_cost"] for h in r["history"]], "o-", color=color,
+                     label=f"{r['policy']} seed {r['seed']}: realised")
+        axes[2].plot(it, [h["predicted_cost"] for h in r["history"]], "s--", color=color, alpha=0.6,
+                     label="predicted by the GP model")
+    axes[2].axhline(base[LQ_NAME]["mean"], color="k", ls=":", label=f"{LQ_NAME} (evaluation)")
+    axes[2].set(xlabel="iteration (0 = random inputs)", ylabel="average stage cost", ylim=(0, 1.05),
+                title="Learning history")
+    axes[2].legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policies", nargs="*", default=["quadratic"], choices=["linear", "quadratic"])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
+    ap.add_argument("--iterations", type=int, default=None, help="learning iterations (the learner's default)")
+    ap.add_argument("--learner-options", metavar="JSON", default="{}",
+                    help="extra SelfTuningRegulator keywords, e.g. '{\"n_inducing\": 200}'")
+    ap.add_argument("--nmpc", action="store_true", help="also NMPC with the best LQ R (horizon 20 steps)")
+    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each reference in s (20)")
+    ap.add_argument("--x0-std", type=float, default=0.01, help="std of the evaluation start about upright (0.01)")
+    ap.add_argument("--eval-seed", type=int, default=808, help="seed of the LQ tuning and evaluation references")
+    ap.add_argument("--jobs", type=int, default=1, help="local worker processes (1 = in this process)")
+    ap.add_argument("--out", default="results/figure8")
+    ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure8.json")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    T = round(args.seconds / plant.dt)
-    H = round(args.horizon / plant.dt)
-    t0 = time.perf_counter()
-    lq, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=np.logspace(-4, 0, 9), horizon=100,
-                                n_trajectories=args.n_eval, T=T, rng=np.random.default_rng(7))
-    print(f"best LQ: R = {sweep.best_R:.3g}, cost {sweep.best_cost:.4f} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    stc = SelfTuningRegulator(plant, reference, Hr, policy=args.policy, horizon=args.horizon)
-    stc.fit(iterations=args.iterations, rng=np.random.default_rng(args.seed))
-    print(stc.history_table(), flush=True)
-    table = evaluate({f"learned {args.policy}": stc.controller, "LQ": lq, "zero": ZeroController(Hr=Hr)}, plant,
-                     reference, args.n_eval, T, np.random.default_rng(8), keep_trajectories=True)
-    print(f"\nDoubleCartPole, sinusoid 0.8 rad/s, H = {H} steps: average stage cost over {args.n_eval} references "
-          f"of {args.seconds:g} s\n\n{table.to_markdown()}")
-    plt = _pyplot()
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 4.5))
-    traj_l, traj_q = table.trajectories[f"learned {args.policy}"][0], table.trajectories["LQ"][0]
-    ax1.plot(traj_l.time[:-1], traj_l.r[:, 0], "k", lw=2.5, label="reference")
-    ax1.plot(traj_q.time, traj_q.x[:, 0], "--", label="LQ")
-    ax1.plot(traj_l.time, traj_l.x[:, 0], label=f"learned {args.policy}")
-    ax1.set_xlabel("time (s)")
-    ax1.set_ylabel("cart x-position (m)")
-    ax1.set_title("Double cart-pole tracking a sinusoid (Hall et al. 2011, Fig. 8)")
-    ax1.legend()
-    ax1.grid(alpha=0.3)
-    plot_learning_curve(stc.history, ax2, baseline=table["LQ"], baseline_label="LQ (evaluation)")
-    print(f"wrote {save_figure(fig, out / 'figure8.png')}")
-    (out / "figure8.md").write_text(table.to_markdown() + "\n\n" + stc.history_table() + "\n")
-    (out / "figure8.json").write_text(json.dumps({"names": table.names, "mean": table.mean.tolist(),
-                                                  "stderr": table.stderr.tolist(), "best_R": sweep.best_R,
-                                                  "history": stc.history_dicts(),
-                                                  "fit_seconds": stc.fit_seconds}, indent=2))
+    if args.replot:
+        records = json.loads((out / "figure8.json").read_text())["records"]
+    else:
+        options = json.loads(args.learner_options)
+        common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std}
+        print("tuning the LQ baseline ...", flush=True)
+        records = [baseline_task(**common, nmpc=args.nmpc)]
+        tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options, **common}
+                 for p in args.policies for s in args.seeds]
+        with make_executor(jobs=args.jobs) as ex:
+            records += run_tasks(learned_task, tasks, ex, desc="figure 8 fits")
+        (out / "figure8.json").write_text(json.dumps({"arguments": vars(args), "records": records}, indent=1))
+    text = tables(records)
+    print(f"\nDoubleCartPole, sinusoid 0.8 rad/s: average stage cost over the evaluation references\n\n{text}")
+    (out / "figure8.md").write_text(text + "\n")
+    print(f"wrote {plot(records, out / 'figure8.png')}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -101,7 +101,8 @@ class DynamicsModel:
     def fit(cls, states_list: object, inputs_list: object, *, restarts: int = 2,
             rng: np.random.Generator | None = None, maxiter: int = 300, verbose: bool = False,
             bucket: int = DEFAULT_BUCKET, init: DynamicsModel | None = None,
-            state_inputs: Sequence[int] | None = None, inducing: int | None = None) -> DynamicsModel:
+            state_inputs: Sequence[int] | None = None, inducing: int | None = None,
+            optimize_inducing: bool = False) -> DynamicsModel:
         """Build the training pairs of the rollouts and train the GP (see :meth:`GPModel.fit`).
 
         Parameters
@@ -117,6 +118,8 @@ class DynamicsModel:
         inducing : int, optional
             Train the FITC sparse GP with this many inducing inputs drawn from the pairs (exact GP when
             omitted, or when there are no more pairs than that).
+        optimize_inducing : bool
+            Optimise those inducing inputs with the hyperparameters (see :meth:`GPModel.fit`).
         """
         X, Y = training_pairs(states_list, inputs_list)
         n = Y.shape[1]
@@ -125,7 +128,7 @@ class DynamicsModel:
         sparse = inducing is not None and len(X) > inducing
         gp = GPModel.fit(X[:, columns], Y, restarts=restarts, rng=rng, maxiter=maxiter, verbose=verbose,
                          bucket=bucket, init=None if init is None else init.gp,
-                         inducing=inducing if sparse else None)
+                         inducing=inducing if sparse else None, optimize_inducing=optimize_inducing and sparse)
         return cls(gp, n, m, state_inputs)
 
     from_rollouts = fit

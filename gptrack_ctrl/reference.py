@@ -55,6 +55,10 @@ class LinearReference:
     cov0 : array_like [p, p], optional
         Covariance of :math:`r_0`; the stationary covariance by default (required when the filter has no
         stationary distribution, e.g. poles on the unit circle).
+    invariant_cov : array_like [p, p], optional
+        A stationary covariance of a filter whose stationary law is not unique (poles on the unit circle),
+        :math:`\Sigma = A_f \Sigma A_f^T + B_f B_f^T`; :meth:`stationary_cov` returns it. For example the
+        random-phase law of a sinusoid.
 
     Attributes
     ----------
@@ -64,7 +68,8 @@ class LinearReference:
         State dimension of the plant the reference is for.
     """
 
-    def __init__(self, A_f: object, B_f: object, S: object, mean0: object = None, cov0: object = None) -> None:
+    def __init__(self, A_f: object, B_f: object, S: object, mean0: object = None, cov0: object = None,
+                 invariant_cov: object = None) -> None:
         A_f = as_array("A_f", np.atleast_2d(np.asarray(A_f, dtype=float)))
         if A_f.ndim != 2 or A_f.shape[0] != A_f.shape[1]:
             raise ValueError(f"A_f must be a square matrix [p, p], got {list(A_f.shape)}")
@@ -76,6 +81,16 @@ class LinearReference:
         self.A_f, self.B_f, self.S = A_f, B_f, S
         self.p, self.n = p, S.shape[0]
         self.mean0 = np.zeros(p) if mean0 is None else as_vector("mean0", mean0, p)
+        self.invariant_cov = None
+        if invariant_cov is not None:
+            if not self.marginally_stable:
+                raise ValueError("invariant_cov is for filters without a unique stationary law (spectral radius "
+                                 "of A_f = 1); this one has its own")
+            invariant_cov = as_psd("invariant_cov", invariant_cov, p)
+            residual = A_f @ invariant_cov @ A_f.T + B_f @ B_f.T - invariant_cov
+            if np.max(np.abs(residual)) > 1e-9 * max(1.0, np.max(np.abs(invariant_cov))):
+                raise ValueError("invariant_cov is not stationary: A_f Sigma A_f^T + B_f B_f^T != Sigma")
+            self.invariant_cov = invariant_cov
         if cov0 is None:
             cov0 = self.stationary_cov()
             if cov0 is None:
@@ -126,24 +141,25 @@ class LinearReference:
         Raises
         ------
         ValueError
-            If the filter has no stationary law (poles on the unit circle).
+            If the filter has no stationary law (poles on the unit circle and no ``invariant_cov``).
         """
         if not (np.isfinite(scale) and scale >= 0):
             raise ValueError(f"scale must be non-negative, got {scale}")
         cov = self.stationary_cov()
         if cov is None:
             raise ValueError("this reference filter has no stationary distribution (spectral radius of A_f >= 1)")
-        cov = scale**2 * cov
-        return LinearReference(self.A_f, self.B_f, self.S, np.zeros(self.p), cov)
+        return LinearReference(self.A_f, self.B_f, self.S, np.zeros(self.p), scale**2 * cov,
+                               invariant_cov=self.invariant_cov)
 
     @classmethod
-    def sinusoid(cls, omega: float, dt: float, amplitude_std: float, S: object) -> LinearReference:
-        r"""Sinusoid of angular frequency ``omega`` with random amplitude and phase.
+    def sinusoid(cls, omega: float, dt: float, amplitude_std: float, S: object,
+                 start: str = "zero") -> LinearReference:
+        r"""Sinusoid :math:`r(t) = A \sin(\omega t + \phi)` of angular frequency ``omega``, random amplitude.
 
-        The state is ``[position, rate]``; the exact discretisation of
-        :math:`\ddot r = -\omega^2 r` is a rotation, :math:`B_f = 0`, and
-        :math:`r_0 \sim N(0, \operatorname{diag}(\sigma^2, \omega^2\sigma^2))`, which gives a Gaussian
-        amplitude of standard deviation ``amplitude_std`` in every coordinate and a uniform phase.
+        The state is ``[position, rate]``; the exact discretisation of :math:`\ddot r = -\omega^2 r` is a
+        rotation and :math:`B_f = 0`. The random-phase law
+        :math:`r_0 \sim N(0, \operatorname{diag}(\sigma^2, \omega^2\sigma^2))` is invariant under the
+        rotation, so it is the filter's stationary law (:meth:`stationary`).
 
         Parameters
         ----------
@@ -152,17 +168,31 @@ class LinearReference:
         dt : float
             Sample period in s (> 0).
         amplitude_std : float
-            Standard deviation of the position (> 0).
+            Standard deviation :math:`\sigma` of the amplitude (> 0).
         S : array_like [n, 2]
             Map from ``[position, rate]`` to a state reference.
+        start : {"zero", "stationary"}
+            Law of ``r_0``. ``"zero"`` (default): :math:`r(t) = A \sin(\omega t)` with
+            :math:`A \sim N(0, \sigma^2)`, so the position is 0 at ``t = 0`` and the rate is
+            :math:`A\omega`. ``"stationary"``: a uniform phase, the position at ``t = 0`` is
+            :math:`N(0, \sigma^2)`.
+
+        Examples
+        --------
+        >>> ref = LinearReference.sinusoid(0.8, 0.05, 0.6, [[1.0, 0.0], [0.0, 1.0]])
+        >>> ref.cov0.diagonal().round(4).tolist(), ref.stationary().cov0.diagonal().round(4).tolist()
+        ([0.0, 0.2304], [0.36, 0.2304])
         """
         for name, val in (("omega", omega), ("dt", dt), ("amplitude_std", amplitude_std)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be positive, got {val}")
+        if start not in ("zero", "stationary"):
+            raise ValueError(f"start must be 'zero' or 'stationary', got {start!r}")
         c, s = np.cos(omega * dt), np.sin(omega * dt)
         A_f = np.array([[c, s / omega], [-omega * s, c]])
-        cov0 = np.diag([amplitude_std**2, (omega * amplitude_std) ** 2])
-        return cls(A_f, np.zeros((2, 1)), S, cov0=cov0)
+        random_phase = np.diag([amplitude_std**2, (omega * amplitude_std) ** 2])
+        cov0 = random_phase if start == "stationary" else np.diag([0.0, (omega * amplitude_std) ** 2])
+        return cls(A_f, np.zeros((2, 1)), S, cov0=cov0, invariant_cov=random_phase)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -171,9 +201,12 @@ class LinearReference:
         return bool(np.max(np.abs(np.linalg.eigvals(self.A_f))) >= 1.0 - 1e-9)
 
     def stationary_cov(self) -> np.ndarray | None:
-        r"""Stationary covariance :math:`\Sigma = A_f \Sigma A_f^T + B_f B_f^T`, or ``None`` if none exists."""
+        r"""Stationary covariance :math:`\Sigma = A_f \Sigma A_f^T + B_f B_f^T`, or ``None`` if none exists.
+
+        For a filter with poles on the unit circle it is the ``invariant_cov`` given at construction, if any.
+        """
         if self.marginally_stable:
-            return None
+            return self.invariant_cov
         return scipy.linalg.solve_discrete_lyapunov(self.A_f, self.B_f @ self.B_f.T)
 
     # ------------------------------------------------------------------ sampling

@@ -29,11 +29,13 @@ from .propagate import long_term_cost
 from .reference import LinearReference, augmented_state
 from .simulate import Trajectory, default_cost, simulate
 
-#: per plant: the paper's prediction horizon (s) and policy, and the states the GP sees (a cart's dynamics
-#: do not depend on where on the track it is, so its position is left out)
+#: per plant: the paper's prediction horizon (s) and policy, the states the GP sees (a cart's dynamics do
+#: not depend on where on the track it is, so its position is left out) and the spread of the start state
+#: about upright (on the double cart-pole 0.1 on every state starts the belief where even the LQ tracker
+#: drops the links, and the expected cost of every policy saturates)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "linear", "state_inputs": (1, 2, 3)},
-    DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5)},
+    CartPole: {"horizon": 3.0, "policy": "linear", "state_inputs": (1, 2, 3), "x0_std": 0.1},
+    DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
 
@@ -177,8 +179,9 @@ class SelfTuningRegulator:
     warm_start : {None, "lq"}
         ``"lq"`` starts the policy search from the small-signal equivalent of an LQ tracker designed on the
         plant's linearisation (uses the plant model); ``None`` from a small random policy.
-    x0_std : float
-        Std of the initial state (about upright), for the rollouts and the initial belief.
+    x0_std : float, optional
+        Std of the initial state (about upright), for the rollouts and the initial belief; 0.1 by default, 0.03
+        on the double cart-pole.
     train_start : {"stationary", "rest", "mixture"}
         Law of the training references and of the preview in the start belief: the stationary law (default),
         the reference's own initial law, or an equal mixture of the two (rollouts alternate, and the expected
@@ -214,6 +217,9 @@ class SelfTuningRegulator:
         inducing inputs drawn from the data (``None``: always the exact GP). The propagation's cost then
         grows with ``n_inducing`` instead of ``N`` (timings in the README). The cart-pole's paper budget
         stays below 300 pairs, so its learner is unchanged.
+    optimize_inducing : bool
+        Optimise the inducing inputs jointly with the hyperparameters (FITC marginal likelihood) instead of
+        holding the drawn ones fixed.
     progress : bool
         Show progress bars.
 
@@ -232,12 +238,13 @@ class SelfTuningRegulator:
     def __init__(self, plant: Plant, reference: LinearReference, Hr: int, *, policy: str | None = None,
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
-                 warm_start: str | None = None, x0_std: float = 0.1, train_start: str = "stationary",
+                 warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0,
                  state_inputs: Any = "auto", model_lq_R: Any = (), robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
-                 sparse_above: int | None = 300, n_inducing: int = 100, progress: bool = True) -> None:
+                 sparse_above: int | None = 300, n_inducing: int = 100, optimize_inducing: bool = False,
+                 progress: bool = True) -> None:
         if not isinstance(plant, Plant):
             raise TypeError(f"plant must be a Plant, got {type(plant).__name__}")
         if not isinstance(reference, LinearReference):
@@ -251,6 +258,7 @@ class SelfTuningRegulator:
         if warm_start not in (None, "lq"):
             raise ValueError(f"warm_start must be None or 'lq', got {warm_start!r}")
         horizon = paper["horizon"] if horizon is None else horizon
+        x0_std = paper.get("x0_std", 0.1) if x0_std is None else x0_std
         for name, val in (("horizon", horizon), ("initial_seconds", initial_seconds),
                           ("rollout_seconds", rollout_seconds), ("x0_std", x0_std)):
             if not (np.isfinite(val) and val > 0):
@@ -272,7 +280,7 @@ class SelfTuningRegulator:
             raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
-        stationary = None if reference.marginally_stable else reference.stationary(train_spread)
+        stationary = None if reference.stationary_cov() is None else reference.stationary(train_spread)
         if stationary is None:
             train_start = "rest"  # no stationary law: the reference's own initial law is the training law
         self.train_start = train_start
@@ -306,6 +314,7 @@ class SelfTuningRegulator:
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
         self.sparse_above = None if sparse_above is None else positive_int("sparse_above", sparse_above)
         self.n_inducing = positive_int("n_inducing", n_inducing)
+        self.optimize_inducing = bool(optimize_inducing)
         self.progress = bool(progress)
         self.fit_seconds = float("nan")
         self.history: list[IterationRecord] = []
@@ -362,7 +371,8 @@ class SelfTuningRegulator:
         n_pairs = sum(len(u) for u in inputs)
         sparse = self.sparse_above is not None and n_pairs > self.sparse_above
         return DynamicsModel.fit(states, inputs, restarts=self.gp_restarts, rng=rng, state_inputs=self.state_inputs,
-                                 inducing=self.n_inducing if sparse else None)
+                                 inducing=self.n_inducing if sparse else None,
+                                 optimize_inducing=self.optimize_inducing and sparse)
 
     def fit(self, iterations: int = 8, rng: np.random.Generator | int | None = None) -> SelfTuningRegulator:
         """Run the learning loop.

@@ -128,3 +128,19 @@ def test_the_regulator_switches_to_fitc_above_its_threshold():
     assert sparse.model.gp.inducing.shape == (12, 4) and sparse.model.gp.N == 20
     exact = SelfTuningRegulator(plant, ref, 1, **kwargs).fit(iterations=1, rng=0)
     assert exact.model.gp.inducing is None
+
+
+def test_optimised_inducing_inputs_raise_the_fitc_likelihood_and_approach_the_exact_gp():
+    X, Y, _ = _data(N=150, D=2, E=2, seed=5)
+    fixed = GPModel.fit(X, Y, inducing=6, restarts=0, rng=np.random.default_rng(0))
+    moved = GPModel.fit(X, Y, inducing=6, restarts=0, rng=np.random.default_rng(0), optimize_inducing=True)
+    assert moved.inducing.shape == (6, 2)
+    assert not np.allclose(moved.inducing, fixed.inducing)
+    assert moved.log_marginal_likelihood > fixed.log_marginal_likelihood + 1.0
+    exact = GPModel.fit(X, Y, restarts=0)
+    Xs = np.random.default_rng(2).standard_normal((200, 2))
+    err_fixed = np.abs(fixed.predict(Xs)[0] - exact.predict(Xs)[0]).mean()
+    err_moved = np.abs(moved.predict(Xs)[0] - exact.predict(Xs)[0]).mean()
+    assert err_moved < err_fixed
+    with pytest.raises(ValueError, match="optimize_inducing needs inducing"):
+        GPModel.fit(X, Y, optimize_inducing=True)

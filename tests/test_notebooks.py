@@ -28,5 +28,7 @@ def test_notebook_ships_with_outputs_and_their_reading(path):
     images = [o for c in code for o in c.outputs if "image/png" in o.get("data", {})]
     assert len(images) >= 2  # tracking + learning curve, input effort
     text = "\n".join(c.source for c in nb.cells)
-    assert "plot_inputs(" in text and "true-plant tuning of the LQ sweep" in text
+    assert "plot_inputs(" in text and "evaluate(" in text and "tune_lq_tracker(" in text
+    if path.name == "compare_cartpole.ipynb":
+        assert "true-plant tuning of the LQ sweep" in text
     assert nb.cells[-1].cell_type == "markdown" and len(nb.cells[-1].source) > 300  # the interpretation

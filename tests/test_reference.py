@@ -27,7 +27,7 @@ def test_first_order_starts_at_rest_by_default_then_follows_the_filter():
     with pytest.raises(ValueError, match="start must be"):
         LinearReference.first_order(0.98, 0.6, cart_position_map(4), start="random")
     with pytest.raises(ValueError, match="no stationary distribution"):
-        LinearReference.sinusoid(0.8, 0.05, 0.6, cart_position_map(6, 2)).stationary()
+        LinearReference([[1.0]], [[0.0]], [[1.0]], cov0=[[1.0]]).stationary()
 
 
 def test_first_order_sample_std_matches_stationary_std():
@@ -91,17 +91,39 @@ def test_kalman_predict_of_preview_against_monte_carlo_and_filterpy():
     np.testing.assert_allclose(P1, fP, atol=1e-14)
 
 
-def test_sinusoid_is_a_sinusoid_with_stationary_cov0():
-    omega, dt = 0.8, 0.05
-    ref = LinearReference.sinusoid(omega, dt, 0.6, cart_position_map(6, 2))
-    assert ref.marginally_stable and ref.stationary_cov() is None
-    r = ref.sample(400, np.random.default_rng(6))
+def test_sinusoid_starts_at_zero_position_with_a_gaussian_amplitude():
+    omega, dt, std = 0.8, 0.05, 0.6
+    ref = LinearReference.sinusoid(omega, dt, std, cart_position_map(6, 2))
+    rng = np.random.default_rng(6)
     t = dt * np.arange(400)
-    amp = np.hypot(r[0, 0], r[0, 1] / omega)
-    phase = np.arctan2(r[0, 0], r[0, 1] / omega)
-    np.testing.assert_allclose(r[:, 0], amp * np.sin(omega * t + phase), atol=1e-10)
-    np.testing.assert_allclose(r[:, 1], amp * omega * np.cos(omega * t + phase), atol=1e-10)
-    np.testing.assert_allclose(ref.A_f @ ref.cov0 @ ref.A_f.T, ref.cov0, atol=1e-12)
+    amplitudes = []
+    for _ in range(2000):
+        r = ref.sample(400, rng)
+        amp = r[0, 1] / omega                                   # r(t) = A sin(omega t): r_0 = [0, A omega]
+        assert r[0, 0] == 0.0
+        np.testing.assert_allclose(r[:, 0], amp * np.sin(omega * t), atol=1e-10)
+        np.testing.assert_allclose(r[:, 1], amp * omega * np.cos(omega * t), atol=1e-10)
+        amplitudes.append(amp)
+    assert np.std(amplitudes) == pytest.approx(std, rel=0.05) and abs(np.mean(amplitudes)) < 0.05
+    with pytest.raises(ValueError, match="start must be"):
+        LinearReference.sinusoid(omega, dt, std, cart_position_map(6, 2), start="rest")
+
+
+def test_sinusoid_stationary_law_is_the_random_phase_law_and_invariant():
+    omega, dt, std = 0.8, 0.05, 0.6
+    ref = LinearReference.sinusoid(omega, dt, std, cart_position_map(6, 2))
+    assert ref.marginally_stable
+    stationary = ref.stationary()
+    Sigma = ref.stationary_cov()
+    np.testing.assert_allclose(Sigma, np.diag([std**2, (omega * std) ** 2]))
+    np.testing.assert_allclose(stationary.cov0, Sigma)
+    np.testing.assert_allclose(ref.A_f @ Sigma @ ref.A_f.T, Sigma, atol=1e-12)
+    draws = np.array([stationary.sample(60, np.random.default_rng(k))[[0, 59], 0] for k in range(3000)])
+    np.testing.assert_allclose(draws.std(0), [std, std], rtol=0.06)   # the position law does not change
+    with pytest.raises(ValueError, match="not stationary"):
+        LinearReference(ref.A_f, ref.B_f, ref.S, cov0=ref.cov0, invariant_cov=np.diag([1.0, 2.0]))
+    with pytest.raises(ValueError, match="has its own"):
+        LinearReference([[0.9]], [[0.1]], [[1.0]], invariant_cov=[[1.0]])
 
 
 def test_same_seed_same_samples():

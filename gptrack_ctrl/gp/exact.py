@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,7 +30,7 @@ from .factors import (
 )
 from .kernel import _predict_jit
 from .moments import _moments_jit
-from .sparse import _compute_sparse_factors_jit, _fitc_nlml_jit
+from .sparse import compute_sparse_factors, fitc_nlml_per_output
 from .training import (
     GPOptimizationWarning,
     LogHyperparameters,
@@ -40,6 +41,7 @@ from .training import (
     _pad_data,
     _target_scale,
 )
+from .training import optimize_inducing as _optimize_inducing_joint
 
 
 def _hyper_array(name: str, value: object, E: int, D: int | None) -> np.ndarray:
@@ -163,12 +165,12 @@ class GPModel:
         with float64():
             data = [jnp.asarray(a) for a in (Xp, Yp, mask, self.inducing)]
             hyp = [jnp.asarray(a) for a in (self.lengthscales, self.signal_std**2, self.noise_std**2)]
-            factors, ok = _compute_sparse_factors_jit(*data, *hyp)
+            factors, ok = compute_sparse_factors(*data, *hyp)
             if not np.all(np.asarray(ok)):
                 raise np.linalg.LinAlgError(
                     f"the FITC factorisation of output(s) {np.flatnonzero(~np.asarray(ok)).tolist()} failed; "
                     "check for duplicated inducing inputs")
-            nlml = np.asarray(_fitc_nlml_jit(*data, *hyp))
+            nlml = fitc_nlml_per_output(*data, *hyp)
         self.factors = factors
         self.jitter = np.zeros(self.E)
         self.log_marginal_likelihood_per_output = -nlml
@@ -183,7 +185,7 @@ class GPModel:
     @classmethod
     def fit(cls, X: object, Y: object, *, restarts: int = 2, rng: np.random.Generator | None = None,
             maxiter: int = 300, verbose: bool = False, bucket: int = DEFAULT_BUCKET,
-            init: GPModel | None = None, inducing: object = None) -> GPModel:
+            init: GPModel | None = None, inducing: object = None, optimize_inducing: bool = False) -> GPModel:
         """Train the hyperparameters by maximising the penalised log marginal likelihood.
 
         Each output is trained on its own (the outputs are independent): L-BFGS-B (scipy) on the negative
@@ -209,7 +211,11 @@ class GPModel:
             Warm start from another model's hyperparameters (same D and E).
         inducing : int or array_like [M, D], optional
             Train the FITC sparse GP instead, on its own marginal likelihood: ``M`` inducing inputs drawn
-            from the data without replacement (with ``rng``), or the given ``Z``; they are held fixed.
+            from the data without replacement (with ``rng``), or the given ``Z``; they are held fixed unless
+            ``optimize_inducing``.
+        optimize_inducing : bool, default False
+            With ``inducing``: after the per-output training, optimise the shared inducing inputs jointly with
+            all hyperparameters on the summed FITC marginal likelihood (``maxiter`` L-BFGS-B iterations).
 
         Returns
         -------
@@ -223,6 +229,8 @@ class GPModel:
             initial hyperparameters are kept).
         """
         X, Y = _check_data(X, Y)
+        if optimize_inducing and inducing is None:
+            raise ValueError("optimize_inducing needs inducing (M or Z): it optimises the FITC inducing inputs")
         restarts = positive_int("restarts", restarts, minimum=0)
         maxiter = positive_int("maxiter", maxiter)
         bucket = positive_int("bucket", bucket)
@@ -279,8 +287,28 @@ class GPModel:
                     print(f"GP output {e}: penalised NLML {best[0]:.6g}, ell {np.exp(hyp.log_lengthscales)}, "
                           f"alpha {np.exp(hyp.log_signal_std):.4g}, sn {np.exp(hyp.log_noise_std):.4g} "
                           f"({time.perf_counter() - t0:.2f} s)")
+            if optimize_inducing:
+                Z, fitted = cls._optimize_inducing(Z, fitted, Xj, jnp.asarray(Yp), maskj, lsx, std_x, std_y,
+                                                   maxiter)
         ell, sf, sn = (np.exp(np.array(field)) for field in zip(*fitted))
         return cls(X, Y, ell, sf, sn, bucket=bucket, inducing=Z)
+
+    @staticmethod
+    def _optimize_inducing(Z: np.ndarray, fitted: list[LogHyperparameters], X: jax.Array, Y: jax.Array,
+                           mask: jax.Array, log_std_x: jax.Array, std_x: np.ndarray, std_y: np.ndarray,
+                           maxiter: int) -> tuple[np.ndarray, list[LogHyperparameters]]:
+        """Joint FITC optimisation of ``Z`` and the hyperparameters of all outputs (same bounds as training)."""
+        E = len(fitted)
+        stack = LogHyperparameters(*(np.stack(f) for f in zip(*fitted)))
+        lo = LogHyperparameters(np.tile(np.log(std_x) - math.log(1e4), (E, 1)), np.log(std_y) - math.log(1e6),
+                                np.log(std_y) - math.log(1e6))
+        hi = LogHyperparameters(np.tile(np.log(std_x) + math.log(1e4), (E, 1)), np.log(std_y) + math.log(1e3),
+                                np.log(std_y) + math.log(1e3))
+        Z, stack, ok = _optimize_inducing_joint(Z, stack, X, Y, mask, log_std_x, lo, hi, maxiter)
+        if not ok:
+            warnings.warn("the joint optimisation of the inducing inputs did not converge; keeping the best "
+                          "point found", GPOptimizationWarning, stacklevel=3)
+        return Z, [LogHyperparameters(*(f[e] for f in stack)) for e in range(E)]
 
     # ------------------------------------------------------------------ prediction
     def predict(self, Xs: object, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:

@@ -22,6 +22,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .factors import GPFactors
 from .kernel import se_kernel
@@ -45,9 +46,26 @@ def _fitc_parts(X: jax.Array, y: jax.Array, mask: jax.Array, Z: jax.Array, ell: 
     return Luu, Ls, lam, b
 
 
+def _sparse_factors_one(X: jax.Array, y: jax.Array, mask: jax.Array, Z: jax.Array, ell: jax.Array,
+                        sf2: jax.Array, sn2: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``beta`` [M], ``iK`` [M, M] and whether both Cholesky factorisations succeeded, for one output."""
+    eye = jnp.eye(Z.shape[0], dtype=Z.dtype)
+    Luu, Ls, _, b = _fitc_parts(X, y, mask, Z, ell, sf2, sn2)
+    beta = jax.scipy.linalg.cho_solve((Ls, True), b)
+    iK = jax.scipy.linalg.cho_solve((Luu, True), eye) - jax.scipy.linalg.cho_solve((Ls, True), eye)
+    return beta, 0.5 * (iK + iK.T), jnp.all(jnp.isfinite(Ls)) & jnp.all(jnp.isfinite(Luu))
+
+
+_sparse_factors_one_jit = jax.jit(_sparse_factors_one)
+
+
 def compute_sparse_factors(X: jax.Array, Y: jax.Array, mask: jax.Array, Z: jax.Array, lengthscales: jax.Array,
                            signal_var: jax.Array, noise_var: jax.Array) -> tuple[GPFactors, jax.Array]:
-    """FITC factors of all outputs (pure; padded data points masked).
+    """FITC factors of all outputs (padded data points masked), one compiled call per output.
+
+    The outputs are factorised one at a time rather than as one batch: batched Cholesky factorisations and
+    triangular solves of this size (``[E, M, N]``) deadlock the CPU thread pool of jaxlib 0.10 (every pool
+    thread waiting inside a batched ``trsm`` for work queued behind itself).
 
     Parameters
     ----------
@@ -67,15 +85,9 @@ def compute_sparse_factors(X: jax.Array, Y: jax.Array, mask: jax.Array, Z: jax.A
     ok : [E] bool
         Whether both Cholesky factorisations of each output succeeded.
     """
-    eye = jnp.eye(Z.shape[0], dtype=Z.dtype)
-
-    def one(ell: jax.Array, sf2: jax.Array, sn2: jax.Array, y: jax.Array) -> tuple[jax.Array, ...]:
-        Luu, Ls, _, b = _fitc_parts(X, y, mask, Z, ell, sf2, sn2)
-        beta = jax.scipy.linalg.cho_solve((Ls, True), b)
-        iK = jax.scipy.linalg.cho_solve((Luu, True), eye) - jax.scipy.linalg.cho_solve((Ls, True), eye)
-        return beta, 0.5 * (iK + iK.T), jnp.all(jnp.isfinite(Ls)) & jnp.all(jnp.isfinite(Luu))
-
-    beta, iK, ok = jax.vmap(one, in_axes=(0, 0, 0, 1))(lengthscales, signal_var, noise_var, Y)
+    parts = [_sparse_factors_one_jit(X, Y[:, e], mask, Z, lengthscales[e], signal_var[e], noise_var[e])
+             for e in range(Y.shape[1])]
+    beta, iK, ok = (jnp.stack(field) for field in zip(*parts))
     return GPFactors(Z, beta, iK, lengthscales, signal_var, noise_var), ok
 
 
@@ -96,5 +108,12 @@ def fitc_neg_log_marginal_likelihood(X: jax.Array, y: jax.Array, mask: jax.Array
     return 0.5 * quad + 0.5 * logdet + 0.5 * jnp.sum(mask) * math.log(2 * math.pi)
 
 
-_compute_sparse_factors_jit = jax.jit(compute_sparse_factors)
-_fitc_nlml_jit = jax.jit(jax.vmap(fitc_neg_log_marginal_likelihood, in_axes=(None, 1, None, None, 0, 0, 0)))
+_fitc_nlml_one_jit = jax.jit(fitc_neg_log_marginal_likelihood)
+
+
+def fitc_nlml_per_output(X: jax.Array, Y: jax.Array, mask: jax.Array, Z: jax.Array, lengthscales: jax.Array,
+                         signal_var: jax.Array, noise_var: jax.Array) -> np.ndarray:
+    """FITC negative log marginal likelihood of each output [E], one compiled call per output (see
+    :func:`compute_sparse_factors`)."""
+    return np.array([float(_fitc_nlml_one_jit(X, Y[:, e], mask, Z, lengthscales[e], signal_var[e], noise_var[e]))
+                     for e in range(Y.shape[1])])

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
+from jax.flatten_util import ravel_pytree
 
 from .._checks import as_array
 from .factors import JITTERS
@@ -169,6 +170,62 @@ def _fitc_objective(theta: jax.Array, X: jax.Array, y: jax.Array, mask: jax.Arra
 
 
 _fitc_objective_vg = jax.jit(jax.value_and_grad(_fitc_objective))
+
+
+def _fitc_output_objective(Z: jax.Array, hyp: LogHyperparameters, X: jax.Array, y: jax.Array, mask: jax.Array,
+                           log_std_x: jax.Array) -> jax.Array:
+    """The penalised FITC NLML of one output as a function of the inducing inputs ``Z`` and its hyperparameters."""
+    ell, sf2, sn2 = jnp.exp(hyp.log_lengthscales), jnp.exp(2 * hyp.log_signal_std), jnp.exp(2 * hyp.log_noise_std)
+    return fitc_neg_log_marginal_likelihood(X, y, mask, Z, ell, sf2, sn2) + hyper_penalty(hyp, log_std_x)
+
+
+_fitc_output_vg = jax.jit(jax.value_and_grad(_fitc_output_objective, argnums=(0, 1)))
+
+
+def optimize_inducing(Z: np.ndarray, hyps: LogHyperparameters, X: jax.Array, Y: jax.Array, mask: jax.Array,
+                      log_std_x: jax.Array, lo: LogHyperparameters, hi: LogHyperparameters,
+                      maxiter: int) -> tuple[np.ndarray, LogHyperparameters, bool]:
+    """Optimise the shared inducing inputs jointly with every output's hyperparameters (FITC marginal likelihood).
+
+    L-BFGS-B on ``[vec Z, hyperparameters]`` (flattened with :func:`jax.flatten_util.ravel_pytree`), the
+    inducing inputs unbounded and the hyperparameters within ``lo``/``hi`` (fields with a leading ``E`` axis).
+    The objective is the sum over outputs of the penalised FITC NLML, each output one compiled call (batched
+    factorisations of this size deadlock jaxlib 0.10's CPU thread pool).
+
+    Returns
+    -------
+    Z : ndarray [M, D]
+    hyps : LogHyperparameters
+    converged : bool
+        False also when no better finite point than the start was found (the start is then returned).
+    """
+    flat0, unravel = ravel_pytree((jnp.asarray(Z), LogHyperparameters(*map(jnp.asarray, hyps))))
+    lo_flat = ravel_pytree((jnp.full(Z.shape, -jnp.inf), LogHyperparameters(*map(jnp.asarray, lo))))[0]
+    hi_flat = ravel_pytree((jnp.full(Z.shape, jnp.inf), LogHyperparameters(*map(jnp.asarray, hi))))[0]
+
+    def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        Zt, ht = unravel(jnp.asarray(theta))
+        val, gZ, gh = 0.0, jnp.zeros_like(Zt), []
+        for e in range(Y.shape[1]):
+            v, (gz, g) = _fitc_output_vg(Zt, LogHyperparameters(*(f[e] for f in ht)), X, Y[:, e], mask, log_std_x)
+            val, gZ = val + v, gZ + gz
+            gh.append(g)
+        grads = (gZ, LogHyperparameters(*(jnp.stack(f) for f in zip(*gh))))
+        grad = np.asarray(ravel_pytree(grads)[0])
+        if not (np.isfinite(float(val)) and np.all(np.isfinite(grad))):
+            return 1e300, np.zeros_like(theta)
+        return float(val), grad
+
+    x0 = np.asarray(flat0)
+    f0, _ = fun(x0)
+    bounds = [(None if not np.isfinite(a) else a, None if not np.isfinite(b) else b)
+              for a, b in zip(np.asarray(lo_flat), np.asarray(hi_flat))]
+    res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": maxiter})
+    if not (np.isfinite(res.fun) and res.fun < f0):
+        return np.asarray(Z), hyps, bool(res.success) and f0 < 1e300
+    Zt, ht = unravel(jnp.asarray(res.x))
+    ok = bool(res.success) or "ABNORMAL" in str(res.message).upper()
+    return np.asarray(Zt), LogHyperparameters(*(np.asarray(f) for f in ht)), ok
 
 
 def _minimize(X: jax.Array, y: jax.Array, mask: jax.Array, log_std_x: jax.Array, x0: np.ndarray,
