@@ -215,8 +215,10 @@ class SelfTuningRegulator:
     sparse_above, n_inducing : int
         Above ``sparse_above`` training pairs the dynamics model is the FITC sparse GP with ``n_inducing``
         inducing inputs drawn from the data (``None``: always the exact GP). The propagation's cost then
-        grows with ``n_inducing`` instead of ``N`` (timings in the README). The cart-pole's paper budget
-        stays below 300 pairs, so its learner is unchanged.
+        grows with ``n_inducing`` instead of ``N`` (timings in the README). The default, 600, keeps both
+        plants' 30 s budgets exact (200 pairs on the cart-pole, at most 540 on the double cart-pole): on the
+        double cart-pole a FITC model of 100-200 inducing inputs predicts a working LQ tracker to fall, where
+        the exact GP on the same data predicts its cost well, so the sparse model serves larger budgets only.
     optimize_inducing : bool
         Optimise the inducing inputs jointly with the hyperparameters (FITC marginal likelihood) instead of
         holding the drawn ones fixed.
@@ -243,7 +245,7 @@ class SelfTuningRegulator:
                  state_inputs: Any = "auto", model_lq_R: Any = (), robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
-                 sparse_above: int | None = 300, n_inducing: int = 100, optimize_inducing: bool = False,
+                 sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
                  progress: bool = True) -> None:
         if not isinstance(plant, Plant):
             raise TypeError(f"plant must be a Plant, got {type(plant).__name__}")
