@@ -13,7 +13,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -256,12 +255,14 @@ class GPModel:
                 Z = as_array("inducing", inducing, (None, D))
         Xp, Yp, mask = _pad_data(X, Y, padded_size(N, bucket))
         fitted: list[LogHyperparameters] = []
+        bounds: list[tuple[LogHyperparameters, LogHyperparameters]] = []
         t0 = time.perf_counter()
         with float64():
             Xj, maskj, lsx = jnp.asarray(Xp), jnp.asarray(mask), jnp.asarray(np.log(std_x))
             for e, base in enumerate(bases):
                 lo = LogHyperparameters(np.log(std_x) - math.log(1e4), *[np.log(std_y[e]) - math.log(1e6)] * 2)
                 hi = LogHyperparameters(np.log(std_x) + math.log(1e4), *[np.log(std_y[e]) + math.log(1e3)] * 2)
+                bounds.append((lo, hi))
                 lo, hi, x_base = lo.vector(), hi.vector(), base.vector()
                 yj = jnp.asarray(Yp[:, e])
                 starts = [x_base] + [x_base + 0.5 * rng.standard_normal(D + 2) for _ in range(restarts)]
@@ -288,27 +289,15 @@ class GPModel:
                           f"alpha {np.exp(hyp.log_signal_std):.4g}, sn {np.exp(hyp.log_noise_std):.4g} "
                           f"({time.perf_counter() - t0:.2f} s)")
             if optimize_inducing:
-                Z, fitted = cls._optimize_inducing(Z, fitted, Xj, jnp.asarray(Yp), maskj, lsx, std_x, std_y,
-                                                   maxiter)
+                lows, highs = (LogHyperparameters.stack(side) for side in zip(*bounds))
+                Z, joint, ok = _optimize_inducing_joint(Z, LogHyperparameters.stack(fitted), Xj, jnp.asarray(Yp),
+                                                        maskj, lsx, lows, highs, maxiter)
+                if not ok:
+                    warnings.warn("the joint optimisation of the inducing inputs did not converge; keeping the "
+                                  "best point found", GPOptimizationWarning, stacklevel=2)
+                fitted = [joint.output(e) for e in range(E)]
         ell, sf, sn = (np.exp(np.array(field)) for field in zip(*fitted))
         return cls(X, Y, ell, sf, sn, bucket=bucket, inducing=Z)
-
-    @staticmethod
-    def _optimize_inducing(Z: np.ndarray, fitted: list[LogHyperparameters], X: jax.Array, Y: jax.Array,
-                           mask: jax.Array, log_std_x: jax.Array, std_x: np.ndarray, std_y: np.ndarray,
-                           maxiter: int) -> tuple[np.ndarray, list[LogHyperparameters]]:
-        """Joint FITC optimisation of ``Z`` and the hyperparameters of all outputs (same bounds as training)."""
-        E = len(fitted)
-        stack = LogHyperparameters(*(np.stack(f) for f in zip(*fitted)))
-        lo = LogHyperparameters(np.tile(np.log(std_x) - math.log(1e4), (E, 1)), np.log(std_y) - math.log(1e6),
-                                np.log(std_y) - math.log(1e6))
-        hi = LogHyperparameters(np.tile(np.log(std_x) + math.log(1e4), (E, 1)), np.log(std_y) + math.log(1e3),
-                                np.log(std_y) + math.log(1e3))
-        Z, stack, ok = _optimize_inducing_joint(Z, stack, X, Y, mask, log_std_x, lo, hi, maxiter)
-        if not ok:
-            warnings.warn("the joint optimisation of the inducing inputs did not converge; keeping the best "
-                          "point found", GPOptimizationWarning, stacklevel=3)
-        return Z, [LogHyperparameters(*(f[e] for f in stack)) for e in range(E)]
 
     # ------------------------------------------------------------------ prediction
     def predict(self, Xs: object, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:

@@ -49,6 +49,15 @@ class LogHyperparameters(NamedTuple):
         """Split the optimiser's flat vector ``[log ell (D), log alpha, log sn]`` [D + 2]."""
         return cls(theta[:-2], theta[-2], theta[-1])
 
+    @classmethod
+    def stack(cls, hyps: Any) -> LogHyperparameters:
+        """The outputs' hyperparameters stacked along a new leading ``E`` axis (numpy leaves)."""
+        return jax.tree.map(lambda *fields: np.stack(fields), *hyps)
+
+    def output(self, e: int) -> LogHyperparameters:
+        """Output ``e`` of stacked hyperparameters."""
+        return jax.tree.map(lambda field: field[e], self)
+
     def vector(self) -> np.ndarray:
         """The flat vector ``[log ell (D), log alpha, log sn]`` of one output (the optimiser's variables)."""
         return np.concatenate([np.asarray(self.log_lengthscales, dtype=float).ravel(),
@@ -161,22 +170,20 @@ def _pad_data(X: np.ndarray, Y: np.ndarray, n_pad: int) -> tuple[np.ndarray, np.
     return Xp, Yp, mask
 
 
-def _fitc_objective(theta: jax.Array, X: jax.Array, y: jax.Array, mask: jax.Array, log_std_x: jax.Array,
-                    Z: jax.Array) -> jax.Array:
-    """The penalised FITC NLML of one output, inducing inputs ``Z`` fixed, of the optimiser's flat vector."""
-    hyp = LogHyperparameters.from_vector(theta)
-    ell, sf2, sn2 = jnp.exp(hyp.log_lengthscales), jnp.exp(2 * hyp.log_signal_std), jnp.exp(2 * hyp.log_noise_std)
-    return fitc_neg_log_marginal_likelihood(X, y, mask, Z, ell, sf2, sn2) + hyper_penalty(hyp, log_std_x)
-
-
-_fitc_objective_vg = jax.jit(jax.value_and_grad(_fitc_objective))
-
-
 def _fitc_output_objective(Z: jax.Array, hyp: LogHyperparameters, X: jax.Array, y: jax.Array, mask: jax.Array,
                            log_std_x: jax.Array) -> jax.Array:
     """The penalised FITC NLML of one output as a function of the inducing inputs ``Z`` and its hyperparameters."""
     ell, sf2, sn2 = jnp.exp(hyp.log_lengthscales), jnp.exp(2 * hyp.log_signal_std), jnp.exp(2 * hyp.log_noise_std)
     return fitc_neg_log_marginal_likelihood(X, y, mask, Z, ell, sf2, sn2) + hyper_penalty(hyp, log_std_x)
+
+
+def _fitc_objective(theta: jax.Array, X: jax.Array, y: jax.Array, mask: jax.Array, log_std_x: jax.Array,
+                    Z: jax.Array) -> jax.Array:
+    """The penalised FITC NLML of one output, inducing inputs ``Z`` fixed, of the optimiser's flat vector."""
+    return _fitc_output_objective(Z, LogHyperparameters.from_vector(theta), X, y, mask, log_std_x)
+
+
+_fitc_objective_vg = jax.jit(jax.value_and_grad(_fitc_objective))
 
 
 _fitc_output_vg = jax.jit(jax.value_and_grad(_fitc_output_objective, argnums=(0, 1)))
@@ -207,10 +214,10 @@ def optimize_inducing(Z: np.ndarray, hyps: LogHyperparameters, X: jax.Array, Y: 
         Zt, ht = unravel(jnp.asarray(theta))
         val, gZ, gh = 0.0, jnp.zeros_like(Zt), []
         for e in range(Y.shape[1]):
-            v, (gz, g) = _fitc_output_vg(Zt, LogHyperparameters(*(f[e] for f in ht)), X, Y[:, e], mask, log_std_x)
+            v, (gz, g) = _fitc_output_vg(Zt, ht.output(e), X, Y[:, e], mask, log_std_x)
             val, gZ = val + v, gZ + gz
             gh.append(g)
-        grads = (gZ, LogHyperparameters(*(jnp.stack(f) for f in zip(*gh))))
+        grads = (gZ, LogHyperparameters.stack(gh))
         grad = np.asarray(ravel_pytree(grads)[0])
         if not (np.isfinite(float(val)) and np.all(np.isfinite(grad))):
             return 1e300, np.zeros_like(theta)
