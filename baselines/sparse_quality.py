@@ -24,7 +24,7 @@ from gptrack_ctrl.gp import GPModel
 from gptrack_ctrl.lq import design_lq_tracker
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
 from gptrack_ctrl.propagate import long_term_cost
-from gptrack_ctrl.regulator import SelfTuningRegulator
+from gptrack_ctrl.regulator import SelfTuningRegulator, _RandomInputs
 from gptrack_ctrl.simulate import simulate
 
 STATE_INPUTS = (1, 2, 3, 4, 5)
@@ -62,9 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     policy = QuadraticPolicy.from_linear(LinearPolicy.from_lq(lq))
     stc = SelfTuningRegulator(plant, reference, Hr, progress=False)          # its start belief and training law
     rng = np.random.default_rng(0)
-    random_inputs = lambda x, preview: rng.uniform(-plant.u_max, plant.u_max, 1)  # noqa: E731
-    random_inputs.Hr, random_inputs.dt = Hr, plant.dt
-    rollouts = [stc._rollout(random_inputs, 15, rng, i) for i in range(8)]
+    rollouts = [stc._rollout(_RandomInputs(plant, rng), 15, rng, i) for i in range(8)]
     rollouts += [stc._rollout(lq, 60, rng, 1) for _ in range(args.lq_rollouts)]
     X, Y = training_pairs([t.x for t in rollouts], [t.u for t in rollouts])
     X = X[:, [*STATE_INPUTS, plant.n]]

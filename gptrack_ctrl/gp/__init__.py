@@ -1,15 +1,6 @@
 r"""Multi-output squared-exponential ARD Gaussian process with exact moment matching at Gaussian inputs.
 
-Model
------
-``E`` independent GPs share the inputs ``X`` [N, D]. Output ``a`` has the kernel
-
-.. math:: k_a(x, x') = \alpha_a^2 \exp\bigl(-\tfrac12 (x - x')^\top \Lambda_a^{-1} (x - x')\bigr),
-          \qquad \Lambda_a = \operatorname{diag}(\ell_a^2),
-
-plus i.i.d. observation noise :math:`\sigma_{n,a}^2`. With :math:`K_a` the kernel matrix,
-
-.. math:: \beta_a = (K_a + \sigma_{n,a}^2 I)^{-1} y_a, \qquad iK_a = (K_a + \sigma_{n,a}^2 I)^{-1}.
+The model, ``E`` independent SE-ARD GPs on shared inputs, is stated in :mod:`~gptrack_ctrl.gp.factors`.
 
 One job per module:
 
@@ -26,7 +17,9 @@ One job per module:
 - :mod:`~gptrack_ctrl.gp.exact`: the numpy-facing model :class:`GPModel` (exact, or FITC with
   ``inducing=Z``).
 
-The first five are pure, jit-able JAX, which the propagation calls inside its own ``lax.scan``.
+The kernel, factors, moments and training functions are pure, jit-able JAX, which the propagation calls
+inside its own ``lax.scan``; the sparse module's factors and marginal likelihood run one compiled call
+per output.
 """
 
 from .exact import GPModel, load
