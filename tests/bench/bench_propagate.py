@@ -17,21 +17,26 @@ from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 
 
-def cartpole_gp(N, seed=0):
-    """GP on N one-step samples of the cart-pole under random inputs (fixed, sensible hyperparameters)."""
-    plant = CartPole()
-    rng = np.random.default_rng(seed)
+def random_input_pairs(plant, N, episode, x0_std, rng):
+    """N one-step pairs ``([x, u], x' - x)`` under uniform random inputs, restarting every ``episode`` steps
+    from ``x ~ N(0, x0_std^2 I)``."""
     X, Y = [], []
-    x = np.zeros(4)
+    x = np.zeros(plant.n)
     for k in range(N):
-        if k % 20 == 0:
-            x = 0.1 * rng.standard_normal(4)
-        u = rng.uniform(-10, 10, 1)
+        if k % episode == 0:
+            x = x0_std * rng.standard_normal(plant.n)
+        u = rng.uniform(-plant.u_max, plant.u_max, 1)
         x_next = plant.step(x, u, rng)
         X.append(np.r_[x, u])
         Y.append(x_next - x)
         x = x_next
-    X, Y = np.array(X), np.array(Y)
+    return np.array(X), np.array(Y)
+
+
+def cartpole_gp(N, seed=0):
+    """GP on N one-step samples of the cart-pole under random inputs (fixed, sensible hyperparameters)."""
+    plant = CartPole()
+    X, Y = random_input_pairs(plant, N, 20, 0.1, np.random.default_rng(seed))
     ell = np.tile(np.maximum(X.std(0), 0.1) * 2, (4, 1))
     return plant, GPModel(X, Y, ell, Y.std(0), 0.05 * Y.std(0))
 
@@ -74,17 +79,8 @@ def double_cartpole_model(N, inducing=None, seed=0):
 
     plant = DoubleCartPole()
     rng = np.random.default_rng(seed)
-    X, Y = [], []
-    x = np.zeros(6)
-    for k in range(N):
-        if k % 15 == 0:
-            x = 0.05 * rng.standard_normal(6)
-        u = rng.uniform(-plant.u_max, plant.u_max, 1)
-        x_next = plant.step(x, u, rng)
-        X.append(np.r_[x[1:], u])                                  # the GP does not see the cart position
-        Y.append(x_next - x)
-        x = x_next
-    X, Y = np.array(X), np.array(Y)
+    X, Y = random_input_pairs(plant, N, 15, 0.05, rng)
+    X = X[:, 1:]                                                   # the GP does not see the cart position
     ell = np.tile(np.maximum(X.std(0), 0.05) * 2, (6, 1))
     Z = None if inducing is None else X[np.sort(rng.choice(N, inducing, replace=False))]
     gp = GPModel(X, Y, ell, Y.std(0), 0.05 * Y.std(0), inducing=Z)
