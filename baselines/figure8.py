@@ -67,7 +67,7 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
     T, H = round(seconds / plant.dt), round(LQ_HORIZON_SECONDS / plant.dt)
     t0 = time.perf_counter()
     lq, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=R_GRID, horizon=H, n_trajectories=n_eval, T=T,
-                                rng=np.random.default_rng(eval_seed))
+                                rng=np.random.default_rng(eval_seed), x0_std=x0_std)
     out = {"kind": "baseline", "best_R": sweep.best_R, "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
            "seconds": time.perf_counter() - t0,
            LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std)}

@@ -632,7 +632,7 @@ class LQSweep:
 
 def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: object = None, *,
                     horizon: int | None = None, n_trajectories: int = 20, T: int | None = None,
-                    rng: np.random.Generator, pad_Hr: int | None = None,
+                    rng: np.random.Generator, pad_Hr: int | None = None, x0_std: float = 0.1,
                     progress: bool = False) -> tuple[LQTracker, LQSweep]:
     r"""The paper's "best LQ controller": sweep the input weight and keep the best on the true plant.
 
@@ -664,6 +664,10 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
         Sample references long enough for this preview length (the zero controller is given
         ``Hr = max(Hr, pad_Hr)``). Sweeps for different ``Hr`` run with the same ``pad_Hr`` and the same seed
         then see identical references, initial states and noise (common random numbers).
+    x0_std : float
+        Initial states ``x0 ~ N(0, x0_std^2 I)``, as in :func:`~gptrack_ctrl.simulate.evaluate`; tune with the
+        spread the tracker will be evaluated on (the weight that wins from 0.1 rad can differ from the one
+        that wins from 0.01 rad).
     progress : bool
         Show a progress bar over the references.
 
@@ -691,7 +695,7 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     zero_Hr = Hr if pad_Hr is None else max(Hr, positive_int("pad_Hr", pad_Hr))
     named: dict[str, object] = {f"LQ R={r:.3g} #{i}": t for i, (r, t) in enumerate(zip(R_grid, trackers))}
     named["zero"] = ZeroController(plant.m, zero_Hr)
-    table = evaluate(named, plant, reference, n_trajectories, T, rng, progress=progress)
+    table = evaluate(named, plant, reference, n_trajectories, T, rng, x0_std=x0_std, progress=progress)
     mean, stderr = np.asarray(table.mean), np.asarray(table.stderr)
     best = int(np.argmin(mean[:-1]))
     sweep = LQSweep(R_grid.copy(), mean[:-1], stderr[:-1], best, Hr, horizon, trackers, table,

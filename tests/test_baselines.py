@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BASELINES = Path(__file__).resolve().parents[1] / "baselines"
@@ -48,3 +49,58 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     assert fit["interaction_seconds"] == pytest.approx(0.5 + 3.0)  # the random inputs, then one 3 s rollout
     assert len(fit["trajectory"]["tip_distance"]) == 20 and (tmp_path / "figure8.png").stat().st_size > 0
     assert "learned quadratic | 0 |" in (tmp_path / "figure8.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def ceiling():
+    sys.path.insert(0, str(BASELINES))
+    try:
+        import policy_ceiling
+        yield policy_ceiling
+    finally:
+        sys.path.remove(str(BASELINES))
+
+
+@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exact(ceiling, kind):
+    """The CasADi rollouts replay evaluate()'s references, starts and noise: same cost, exact gradient."""
+    from gptrack_ctrl.cli import paper_problem
+    from gptrack_ctrl.lq import design_lq_tracker
+    from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
+    from gptrack_ctrl.regulator import LearnedTracker
+    from gptrack_ctrl.simulate import TipCost, evaluate
+
+    plant, reference, _ = paper_problem("cartpole")
+    Hr, T, n = 2, 25, 3
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=3e-3, reference=reference, horizon=20,
+                           u_max=plant.u_max)
+    theta = LinearPolicy.from_lq(lq).params
+    if kind == "quadratic":
+        theta = QuadraticPolicy.from_linear(LinearPolicy.from_lq(lq)).params
+        theta = theta + 0.02 * np.random.default_rng(0).standard_normal(theta.size)
+    policy = ceiling.as_policy(kind, theta, plant.n + Hr, plant.u_max)
+    table = evaluate([LearnedTracker(policy, n=plant.n, p=1, Hr=Hr, dt=plant.dt)], plant, reference, n, T,
+                     np.random.default_rng(3))
+    rollouts = ceiling.draw_rollouts(plant, reference, n, T, Hr, np.random.default_rng(3))
+    f, n_theta = ceiling.rollout_objective(plant, TipCost(plant, reference.S), kind, Hr, rollouts)
+    assert n_theta == theta.size
+    J, g = (np.asarray(a, dtype=float).ravel() for a in f(theta))
+    assert J[0] == pytest.approx(table.mean[0], rel=1e-6)  # summation order differs
+    for i in (0, 2, plant.n, n_theta - 1):
+        e = np.zeros(n_theta)
+        e[i] = 1e-6
+        fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / 2e-6
+        assert g[i] == pytest.approx(fd, rel=1e-5, abs=1e-8)
+
+
+def test_policy_ceiling_treats_a_dropped_pole_as_absorbing_at_cost_one(ceiling):
+    from gptrack_ctrl.cli import paper_problem
+    from gptrack_ctrl.simulate import TipCost
+
+    plant, reference, _ = paper_problem("cartpole")
+    rollouts = ceiling.draw_rollouts(plant, reference, 1, 10, 1, np.random.default_rng(0))
+    rollouts[0]["x0"] = np.array([0.0, 0.0, 2.0, 0.0])  # already down
+    f, n_theta = ceiling.rollout_objective(plant, TipCost(plant, reference.S), "linear", 1, rollouts)
+    J, g = f(np.ones(n_theta))
+    assert float(J) == 1.0 and np.all(np.asarray(g) == 0)

@@ -504,3 +504,18 @@ def test_tune_picks_the_lowest_cost_and_is_reproducible(cartpole, first_order):
         tune_lq_tracker(cartpole, first_order, 1, [1e-3, -1.0], rng=np.random.default_rng(0))
     with pytest.raises(TypeError, match="rng"):
         tune_lq_tracker(cartpole, first_order, 1, grid, rng=0)
+
+
+def test_tune_scores_each_weight_from_the_initial_spread_it_is_given(cartpole, first_order):
+    """x0_std reaches the evaluation: the sweep's costs are those of evaluate() with that spread."""
+    from gptrack_ctrl.simulate import evaluate
+
+    grid = [1e-2, 1e-1]
+    best, sweep = tune_lq_tracker(cartpole, first_order, 1, grid, horizon=20, n_trajectories=2, T=40,
+                                  rng=np.random.default_rng(4), x0_std=0.01)
+    table = evaluate(dict(zip(["a", "b"], sweep.trackers)), cartpole, first_order, 2, 40, np.random.default_rng(4),
+                     x0_std=0.01)
+    np.testing.assert_allclose(sweep.mean, table.mean, rtol=1e-12)
+    _, wide = tune_lq_tracker(cartpole, first_order, 1, grid, horizon=20, n_trajectories=2, T=40,
+                              rng=np.random.default_rng(4))
+    assert not np.allclose(wide.mean, sweep.mean)

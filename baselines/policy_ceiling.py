@@ -1,0 +1,235 @@
+"""How good can the learner's policy class get on the true plant? A model-based ceiling for the learned tracker.
+
+The learned tracker is a sine-squashed linear (or quadratic) policy ``u = u_max sin(K x_tr + b)`` on the
+augmented state. This script finds, for each preview horizon ``Hr``, the best policy of that class *for the
+evaluation's own objective on the true plant*: the average saturating tip cost of ``--n-train`` rollouts of
+``--seconds`` from rest, with the evaluation's initial-state spread and noise, held fixed (common random
+numbers). The rollouts are one CasADi graph of the plant's own discrete map, so the objective's gradient is
+exact, and L-BFGS-B starts from the best-R LQ tracker (``LinearPolicy.from_lq``).
+
+The optimised policy is then scored by :func:`gptrack_ctrl.simulate.evaluate` on the Figure 7 evaluation
+references, beside the LQ tracker it started from. Its ratio to LQ is what no learner of this policy class can
+beat on average (up to the optimiser's local optimum and the training references), so it tells whether a
+target such as "learned/LQ <= 0.95 at every Hr" is reachable for the class at all, and how much of the gap
+between the learned tracker and the ceiling is the learner's.
+
+    python baselines/policy_ceiling.py                       # Hr 1..7, linear policy
+    python baselines/policy_ceiling.py --Hr 1 3 6 --policies linear quadratic
+    python baselines/policy_ceiling.py --Hr 1 --n-train 4 --seconds 3 --n-eval 2 --out /tmp/ceiling  # smoke test
+
+It uses the Figure 7 protocol (cart-pole, first-order reference from rest, 20 evaluation references of 30 s
+drawn with ``--eval-seed + 1``); the LQ R is tuned as in ``figure7.py`` (references of ``--eval-seed``), and
+the ceiling is trained on those same tuning references, never on the evaluation ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import minimize
+
+from gptrack_ctrl.cli import paper_problem
+from gptrack_ctrl.lq import tune_lq_tracker
+from gptrack_ctrl.plants.base import Plant
+from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, n_pairs, pairwise_indices
+from gptrack_ctrl.reference import LinearReference
+from gptrack_ctrl.regulator import LearnedTracker
+from gptrack_ctrl.simulate import TipCost, evaluate
+
+HORIZON_STEPS = 20  # the paper's receding horizon of the LQ tracker (3 s)
+
+
+def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: int, rng: np.random.Generator,
+                  x0_std: float = 0.1, Hr_max: int | None = None) -> list[dict[str, np.ndarray]]:
+    """The references, initial states and noise that :func:`~gptrack_ctrl.simulate.evaluate` draws from ``rng``.
+
+    Each rollout is ``{"r": [T + Hr - 1, p], "x0": [n], "v": [T, n], "w": [T, n]}`` with ``v`` the measurement
+    noise and ``w`` the process noise in units of their std, drawn in the order :func:`simulate` draws them.
+    References are padded to ``Hr_max`` before cutting, as ``evaluate`` does for the longest preview.
+    """
+    Hr_max = Hr if Hr_max is None else Hr_max
+    out = []
+    for _ in range(n):
+        ref_seed, seed = (int(s) for s in rng.integers(2**63 - 1, size=2))
+        r = reference.sample(T + Hr_max - 1, np.random.default_rng(ref_seed))[: T + Hr - 1]
+        x0 = x0_std * rng.standard_normal(plant.n)
+        g = np.random.default_rng(seed)
+        v, w = np.empty((T, plant.n)), np.empty((T, plant.n))
+        for k in range(T):
+            v[k], w[k] = g.standard_normal(plant.n), g.standard_normal(plant.n)
+        out.append({"r": r, "x0": x0, "v": v, "w": w})
+    return out
+
+
+def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
+    """Pre-sine signal ``v`` of a one-input policy with flat parameters ``theta`` (the policies' own order)."""
+    K, rest = theta[:q], theta[q:]
+    v = ca.dot(K, x_tr)
+    if kind == "quadratic":
+        rows, cols = pairwise_indices(q)
+        z = ca.vertcat(*[x_tr[int(i)] * x_tr[int(j)] for i, j in zip(rows, cols)])
+        v = v + ca.dot(rest[: n_pairs(q)], z)
+        rest = rest[n_pairs(q):]
+    return v + rest[0]
+
+
+def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]]
+                      ) -> tuple[ca.Function, int]:
+    """``f(theta) -> (mean average stage cost, gradient)`` over the fixed ``rollouts``, and ``len(theta)``."""
+    n, p = plant.n, rollouts[0]["r"].shape[1]
+    q = n + p * Hr
+    n_theta = q + 1 + (n_pairs(q) if kind == "quadratic" else 0)
+    sigma = plant.noise_std
+    u_max = float(np.asarray(plant.u_max).ravel()[0])
+    x, prev, v, w, theta = (ca.MX.sym(s, d) for s, d in (("x", n), ("prev", p * Hr), ("v", n), ("w", n),
+                                                          ("theta", n_theta)))
+    u = u_max * ca.sin(policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q))
+    angles = list(cost.angles)
+    t = ca.vertcat(*[f(x[i]) for i in angles for f in (ca.sin, ca.cos)])
+    e = ca.mtimes(ca.DM(cost.G_x), ca.vertcat(x, prev[:p])) + ca.mtimes(ca.DM(cost.G_t), t) + ca.DM(cost.g)
+    c = 1 - ca.exp(-0.5 * ca.sumsqr(e) / cost.sigma_c**2)
+    # A dropped link is absorbing, at cost 1: the evaluation counts the rollout as a fall whatever follows, and
+    # the gradient through a spinning pole (chaotic over tens of steps) would only mislead the search.
+    fallen = ca.mmax(ca.fabs(x[list(plant.angle_indices)])) > np.pi / 2
+    step = ca.Function("step", [x, prev, v, w, theta],
+                       [ca.if_else(fallen, x, plant.F(x, u) + sigma * w), ca.if_else(fallen, 1.0, c)])
+    T = rollouts[0]["v"].shape[0]
+    roll = step.mapaccum("roll", T)
+    th = ca.MX.sym("theta", n_theta)
+    total = 0
+    for ro in rollouts:
+        prev_k = np.stack([ro["r"][k:k + Hr].ravel() for k in range(T)], axis=1)
+        _, C = roll(ca.DM(ro["x0"]), ca.DM(prev_k), ca.DM(ro["v"].T), ca.DM(ro["w"].T), ca.repmat(th, 1, T))
+        total = total + ca.sum2(C)
+    J = total / (len(rollouts) * T)
+    return ca.Function("J", [th], [J, ca.gradient(J, th)]), n_theta
+
+
+def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float) -> LinearPolicy | QuadraticPolicy:
+    """The package's policy object with flat parameters ``theta``."""
+    if kind == "linear":
+        return LinearPolicy(theta[None, :q], theta[q:], u_max)
+    return QuadraticPolicy(theta[None, :q], theta[None, q:q + n_pairs(q)], theta[q + n_pairs(q):], u_max)
+
+
+def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Tune LQ, optimise the policy class on the true plant from it, evaluate both."""
+    t0 = time.perf_counter()
+    plant, reference, _ = paper_problem("cartpole")
+    T_eval = round(args.seconds / plant.dt)
+    T_train = round(args.train_seconds / plant.dt)
+    lq, sweep = tune_lq_tracker(plant, reference, Hr, horizon=HORIZON_STEPS, n_trajectories=args.n_eval,
+                                T=T_eval, rng=np.random.default_rng(args.eval_seed), pad_Hr=args.Hr_max)
+    start = LinearPolicy.from_lq(lq)
+    q, u_max = start.q, float(np.asarray(plant.u_max).ravel()[0])
+    theta0 = start.params if kind == "linear" else QuadraticPolicy.from_linear(start).params
+    rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
+                             Hr_max=args.Hr_max)
+    cost = TipCost(plant, reference.S)
+    f, _ = rollout_objective(plant, cost, kind, Hr, rollouts)
+    calls = []
+
+    def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        J, g = f(theta)
+        calls.append(float(J))
+        return float(J), np.asarray(g).ravel()
+
+    J0 = fun(theta0)[0]
+    res = minimize(fun, theta0, jac=True, method="L-BFGS-B", options={"maxiter": args.maxiter})
+    best = LearnedTracker(as_policy(kind, res.x, q, u_max), n=plant.n, p=reference.p, Hr=Hr, dt=plant.dt)
+    table = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference, args.n_eval, T_eval,
+                     np.random.default_rng(args.eval_seed + 1))
+    steps = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference.stationary(), args.n_eval, T_eval,
+                     np.random.default_rng(args.eval_seed + 2))
+    record = {"Hr": Hr, "policy": kind, "n_train": args.n_train, "R": float(sweep.best_R),
+              "train_cost_lq": J0, "train_cost": float(res.fun),
+              "iterations": int(res.nit), "evaluations": len(calls), "message": str(res.message),
+              "theta": res.x.tolist(), "theta_lq": theta0.tolist(),
+              "lq_mean": table["LQ H=20"], "ceiling_mean": table["ceiling"],
+              "lq_falls": int(table.falls[0]), "ceiling_falls": int(table.falls[1]),
+              "lq_costs": table.costs[0].tolist(), "ceiling_costs": table.costs[1].tolist(),
+              "lq_fell": table.fell[0].tolist(), "ceiling_fell": table.fell[1].tolist(),
+              "stationary_lq_mean": steps["LQ H=20"], "stationary_ceiling_mean": steps["ceiling"],
+              "stationary_lq_falls": int(steps.falls[0]), "stationary_ceiling_falls": int(steps.falls[1]),
+              "task_s": time.perf_counter() - t0}
+    return record
+
+
+def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list[float]]) -> str:
+    """Markdown table: LQ, the ceiling, their ratio, and (when given) the learned fits' median ratio."""
+    rows = ["| Hr | policy | LQ R | LQ H=20 (falls) | ceiling (falls) | ceiling/LQ | ceiling, no-fall runs/LQ | "
+            "learned median/LQ (Fig. 7) | large steps: LQ falls, ceiling falls | training rollouts |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(records, key=lambda r: (r["policy"], r["Hr"])):
+        lq, ce = np.asarray(r["lq_costs"]), np.asarray(r["ceiling_costs"])
+        ok = ~(np.asarray(r["lq_fell"]) | np.asarray(r["ceiling_fell"]))  # rollouts in which neither fell
+        learned = figure7.get((r["Hr"], r["policy"]))
+        rows.append(f"| {r['Hr']} | {r['policy']} | {r['R']:.3g} | {r['lq_mean']:.4f} ({r['lq_falls']}) | "
+                    f"{r['ceiling_mean']:.4f} ({r['ceiling_falls']}) | {r['ceiling_mean'] / r['lq_mean']:.3f} | "
+                    f"{ce[ok].mean() / lq[ok].mean():.3f} | "
+                    f"{'-' if learned is None else f'{np.median(learned):.3f}'} | "
+                    f"{r['stationary_lq_falls']}, {r['stationary_ceiling_falls']} | {r['n_train']} |")
+    return "\n".join(rows)
+
+
+def figure7_ratios(path: Path) -> dict[tuple[int, str], list[float]]:
+    """Learned/LQ H=20 ratios per (Hr, policy) from a ``figure7.py`` ``records.jsonl``, if there is one."""
+    if not path.exists():
+        return {}
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lq = {r["Hr"]: r["mean"] for r in recs if r.get("kind") == "lq" and r.get("controller") == "LQ H=20"}
+    out: dict[tuple[int, str], list[float]] = {}
+    for r in recs:
+        if r.get("kind") == "learned" and not r.get("options") and r["Hr"] in lq:
+            out.setdefault((r["Hr"], r["controller"]), []).append(r["mean"] / lq[r["Hr"]])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
+    ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic"])
+    ap.add_argument("--n-train", type=int, default=20, help="training rollouts (20: the LQ tuning references)")
+    ap.add_argument("--train-seconds", type=float, default=30.0, help="length of each training rollout (30 s)")
+    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference (30 s)")
+    ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation (12345)")
+    ap.add_argument("--Hr-max", type=int, default=7, help="references padded to this preview, as in figure7.py")
+    ap.add_argument("--maxiter", type=int, default=200, help="L-BFGS-B iterations (200)")
+    ap.add_argument("--figure7", default="results/figure7/records.jsonl",
+                    help="figure7.py records whose learned ratios are shown beside the ceiling")
+    ap.add_argument("--out", default="results/policy_ceiling", help="output folder (results/policy_ceiling)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records_path = out / "records.jsonl"
+    records = [json.loads(line) for line in records_path.read_text().splitlines()] if records_path.exists() else []
+    done = {(r["Hr"], r["policy"]) for r in records if r["n_train"] == args.n_train}
+    for kind in args.policies:
+        for Hr in args.Hr:
+            if (Hr, kind) in done:
+                continue
+            rec = ceiling_task(Hr, kind, args)
+            print(f"Hr = {Hr} {kind}: LQ {rec['lq_mean']:.4f} ({rec['lq_falls']} falls), ceiling "
+                  f"{rec['ceiling_mean']:.4f} ({rec['ceiling_falls']} falls), ratio "
+                  f"{rec['ceiling_mean'] / rec['lq_mean']:.3f}; train {rec['train_cost_lq']:.4f} -> "
+                  f"{rec['train_cost']:.4f} in {rec['iterations']} iterations, {rec['task_s']:.0f} s", flush=True)
+            records.append(rec)
+            with records_path.open("a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+    table = summarise([r for r in records if r["policy"] in args.policies and r["Hr"] in args.Hr
+                       and r["n_train"] == args.n_train],
+                      figure7_ratios(Path(args.figure7)))
+    (out / "policy_ceiling.md").write_text(table + "\n")
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
