@@ -1,25 +1,29 @@
-"""How good can the learner's policy class get on the true plant? A model-based ceiling for the learned tracker.
+"""The learner's policy class searched on the true plant: how far a known model takes a linear sine policy.
 
 The learned tracker is a sine-squashed linear (or quadratic) policy ``u = u_max sin(K x_tr + b)`` on the
-augmented state. This script finds, for each preview horizon ``Hr``, the best policy of that class *for the
-evaluation's own objective on the true plant*: the average saturating tip cost of ``--n-train`` rollouts of
-``--seconds`` from rest, with the evaluation's initial-state spread and noise, held fixed (common random
-numbers). The rollouts are one CasADi graph of the plant's own discrete map, so the objective's gradient is
-exact, and L-BFGS-B starts from the best-R LQ tracker (``LinearPolicy.from_lq``).
+augmented state. For each preview horizon ``Hr`` this script searches that class *with the true plant and the
+evaluation's own objective*: the average saturating tip cost of ``--n-train`` rollouts of ``--train-seconds``
+from rest, with the evaluation's initial-state spread and noise held fixed (common random numbers). The
+rollouts are one CasADi graph of the plant's own discrete map, so the gradient is exact; L-BFGS-B starts from
+the best-R LQ tracker (``LinearPolicy.from_lq``). In the graph a dropped link is absorbing at cost 1 (the
+evaluation scores a fall near 1 per step), so the objective equals the evaluation's on rollouts without falls.
 
-The optimised policy is then scored by :func:`gptrack_ctrl.simulate.evaluate` on the Figure 7 evaluation
-references, beside the LQ tracker it started from. Its ratio to LQ is what no learner of this policy class can
-beat on average (up to the optimiser's local optimum and the training references), so it tells whether a
-target such as "learned/LQ <= 0.95 at every Hr" is reachable for the class at all, and how much of the gap
-between the learned tracker and the ceiling is the learner's.
+The policy found is then scored by :func:`gptrack_ctrl.simulate.evaluate` on the Figure 7 evaluation
+references, beside the LQ tracker it started from. It is a local search from LQ, not a bound: a fall is a jump
+of the objective that its gradient does not see. What it shows is how much better than LQ a policy of the class
+can be made with a perfect model on a given number of references, and at what cost in falls on new ones.
 
     python baselines/policy_ceiling.py                       # Hr 1..7, linear policy
     python baselines/policy_ceiling.py --Hr 1 3 6 --policies linear quadratic
-    python baselines/policy_ceiling.py --Hr 1 --n-train 4 --seconds 3 --n-eval 2 --out /tmp/ceiling  # smoke test
+    python baselines/policy_ceiling.py --Hr 1 3 5 --n-train 80 --maxiter 150   # more training references
+    python baselines/policy_ceiling.py --Hr 1 --n-train 2 --train-seconds 3 --seconds 3 --n-eval 2 --out /tmp/c
 
 It uses the Figure 7 protocol (cart-pole, first-order reference from rest, 20 evaluation references of 30 s
 drawn with ``--eval-seed + 1``); the LQ R is tuned as in ``figure7.py`` (references of ``--eval-seed``), and
-the ceiling is trained on those same tuning references, never on the evaluation ones.
+the search trains on those same tuning references (and, with more than ``--n-eval`` of them, on further ones
+drawn the same way), never on the evaluation ones. Each finished run is appended to ``OUT/records.jsonl`` and
+skipped when run again with the same settings; ``OUT/policy_ceiling_<n-train>.md`` tabulates every run with
+the settings of the last call.
 """
 
 from __future__ import annotations
@@ -49,11 +53,27 @@ def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: 
                   x0_std: float = 0.1, Hr_max: int | None = None) -> list[dict[str, np.ndarray]]:
     """The references, initial states and noise that :func:`~gptrack_ctrl.simulate.evaluate` draws from ``rng``.
 
-    Each rollout is ``{"r": [T + Hr - 1, p], "x0": [n], "v": [T, n], "w": [T, n]}`` with ``v`` the measurement
-    noise and ``w`` the process noise in units of their std, drawn in the order :func:`simulate` draws them.
-    References are padded to ``Hr_max`` before cutting, as ``evaluate`` does for the longest preview.
+    Parameters
+    ----------
+    plant : Plant
+    reference : LinearReference
+    n, T, Hr : int
+        Number of rollouts, steps per rollout and preview length.
+    rng : numpy.random.Generator
+        The generator ``evaluate`` would be given.
+    x0_std : float
+        Initial states ``x0 ~ N(0, x0_std^2 I)``.
+    Hr_max : int, optional
+        References are sampled for this preview (at least ``Hr``) and then cut, as ``evaluate`` samples them for
+        the longest preview of the controllers it is given.
+
+    Returns
+    -------
+    list of dict
+        ``{"r": [T + Hr - 1, p], "x0": [n], "v": [T, n], "w": [T, n]}`` per rollout, with ``v`` the measurement
+        noise and ``w`` the process noise in units of their std, drawn in the order :func:`simulate` draws them.
     """
-    Hr_max = Hr if Hr_max is None else Hr_max
+    Hr_max = Hr if Hr_max is None else max(Hr, Hr_max)
     out = []
     for _ in range(n):
         ref_seed, seed = (int(s) for s in rng.integers(2**63 - 1, size=2))
@@ -68,7 +88,22 @@ def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: 
 
 
 def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
-    """Pre-sine signal ``v`` of a one-input policy with flat parameters ``theta`` (the policies' own order)."""
+    """Pre-sine signal ``v`` of a one-input policy, symbolic in its flat parameters.
+
+    Parameters
+    ----------
+    kind : {"linear", "quadratic"}
+    theta : casadi.MX
+        Flat parameters in the policies' own order (:attr:`LinearPolicy.params`, :attr:`QuadraticPolicy.params`).
+    x_tr : casadi.MX [q]
+        Augmented state the policy sees.
+    q : int
+
+    Returns
+    -------
+    casadi.MX
+        ``K x_tr (+ L z_tr) + b``.
+    """
     K, rest = theta[:q], theta[q:]
     v = ca.dot(K, x_tr)
     if kind == "quadratic":
@@ -81,7 +116,29 @@ def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
 
 def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]]
                       ) -> tuple[ca.Function, int]:
-    """``f(theta) -> (mean average stage cost, gradient)`` over the fixed ``rollouts``, and ``len(theta)``."""
+    """The search's objective over fixed rollouts, as one CasADi function with its exact gradient.
+
+    Parameters
+    ----------
+    plant : Plant
+        A one-input plant; its own discrete map ``plant.F`` and process noise ``plant.noise_std``.
+    cost : TipCost
+        The evaluation's stage cost on ``[x; r_k]``.
+    kind : {"linear", "quadratic"}
+    Hr : int
+    rollouts : list of dict
+        From :func:`draw_rollouts`; the policy sees ``x + noise_std v`` and the preview, the plant adds
+        ``noise_std w``.
+
+    Returns
+    -------
+    f : casadi.Function
+        ``theta -> (mean average stage cost, gradient)``.
+    n_theta : int
+        Number of policy parameters.
+    """
+    if plant.m != 1:
+        raise ValueError(f"the search is written for one input, the plant has m = {plant.m}")
     n, p = plant.n, rollouts[0]["r"].shape[1]
     q = n + p * Hr
     n_theta = q + 1 + (n_pairs(q) if kind == "quadratic" else 0)
@@ -119,7 +176,7 @@ def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float) -> LinearPolic
 
 
 def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]:
-    """Tune LQ, optimise the policy class on the true plant from it, evaluate both."""
+    """Tune LQ, search the policy class on the true plant from it, evaluate both; the run's record."""
     t0 = time.perf_counter()
     plant, reference, _ = paper_problem("cartpole")
     T_eval = round(args.seconds / plant.dt)
@@ -147,7 +204,7 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
                      np.random.default_rng(args.eval_seed + 1))
     steps = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference.stationary(), args.n_eval, T_eval,
                      np.random.default_rng(args.eval_seed + 2))
-    record = {"Hr": Hr, "policy": kind, "n_train": args.n_train, "R": float(sweep.best_R),
+    record = {"Hr": Hr, "policy": kind, **settings(args), "R": float(sweep.best_R),
               "train_cost_lq": J0, "train_cost": float(res.fun),
               "iterations": int(res.nit), "evaluations": len(calls), "message": str(res.message),
               "theta": res.x.tolist(), "theta_lq": theta0.tolist(),
@@ -161,11 +218,18 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
     return record
 
 
+def settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings that make a run: a record with other settings is not reused."""
+    return {"n_train": args.n_train, "train_seconds": args.train_seconds, "maxiter": args.maxiter,
+            "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "Hr_max": args.Hr_max}
+
+
 def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list[float]]) -> str:
-    """Markdown table: LQ, the ceiling, their ratio, and (when given) the learned fits' median ratio."""
-    rows = ["| Hr | policy | LQ R | LQ H=20 (falls) | ceiling (falls) | ceiling/LQ | ceiling, no-fall runs/LQ | "
-            "learned median/LQ (Fig. 7) | large steps: LQ falls, ceiling falls | training rollouts |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    """Markdown table: LQ, the searched policy, their ratio, and (when given) the learned fits' median ratio."""
+    rows = ["| Hr | policy | LQ R | LQ H=20 (falls) | searched (falls) | searched/LQ | searched/LQ, runs where "
+            "neither fell | learned median/LQ (Fig. 7) | large steps: LQ falls, searched falls | training rollouts | "
+            "search stopped by |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(records, key=lambda r: (r["policy"], r["Hr"])):
         lq, ce = np.asarray(r["lq_costs"]), np.asarray(r["ceiling_costs"])
         ok = ~(np.asarray(r["lq_fell"]) | np.asarray(r["ceiling_fell"]))  # rollouts in which neither fell
@@ -174,7 +238,8 @@ def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list
                     f"{r['ceiling_mean']:.4f} ({r['ceiling_falls']}) | {r['ceiling_mean'] / r['lq_mean']:.3f} | "
                     f"{ce[ok].mean() / lq[ok].mean():.3f} | "
                     f"{'-' if learned is None else f'{np.median(learned):.3f}'} | "
-                    f"{r['stationary_lq_falls']}, {r['stationary_ceiling_falls']} | {r['n_train']} |")
+                    f"{r['stationary_lq_falls']}, {r['stationary_ceiling_falls']} | {r['n_train']} | "
+                    f"{'iteration limit' if r['iterations'] >= r['maxiter'] else 'convergence'} |")
     return "\n".join(rows)
 
 
@@ -192,6 +257,7 @@ def figure7_ratios(path: Path) -> dict[tuple[int, str], list[float]]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the searches asked for (skipping finished ones) and write the table of every run like them."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
     ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic"])
@@ -210,23 +276,23 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     records_path = out / "records.jsonl"
     records = [json.loads(line) for line in records_path.read_text().splitlines()] if records_path.exists() else []
-    done = {(r["Hr"], r["policy"]) for r in records if r["n_train"] == args.n_train}
+    mine = settings(args)
+    same = [r for r in records if all(r.get(k) == v for k, v in mine.items())]
+    done = {(r["Hr"], r["policy"]) for r in same}
     for kind in args.policies:
         for Hr in args.Hr:
             if (Hr, kind) in done:
                 continue
             rec = ceiling_task(Hr, kind, args)
-            print(f"Hr = {Hr} {kind}: LQ {rec['lq_mean']:.4f} ({rec['lq_falls']} falls), ceiling "
+            print(f"Hr = {Hr} {kind}: LQ {rec['lq_mean']:.4f} ({rec['lq_falls']} falls), searched "
                   f"{rec['ceiling_mean']:.4f} ({rec['ceiling_falls']} falls), ratio "
                   f"{rec['ceiling_mean'] / rec['lq_mean']:.3f}; train {rec['train_cost_lq']:.4f} -> "
                   f"{rec['train_cost']:.4f} in {rec['iterations']} iterations, {rec['task_s']:.0f} s", flush=True)
-            records.append(rec)
+            same.append(rec)
             with records_path.open("a") as fh:
                 fh.write(json.dumps(rec) + "\n")
-    table = summarise([r for r in records if r["policy"] in args.policies and r["Hr"] in args.Hr
-                       and r["n_train"] == args.n_train],
-                      figure7_ratios(Path(args.figure7)))
-    (out / "policy_ceiling.md").write_text(table + "\n")
+    table = summarise(same, figure7_ratios(Path(args.figure7)))
+    (out / f"policy_ceiling_{args.n_train}.md").write_text(table + "\n")
     print(table)
     return 0
 

@@ -87,7 +87,9 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     assert n_theta == theta.size
     J, g = (np.asarray(a, dtype=float).ravel() for a in f(theta))
     assert J[0] == pytest.approx(table.mean[0], rel=1e-6)  # summation order differs
-    for i in (0, 2, plant.n, n_theta - 1):
+    q = plant.n + Hr
+    checked = (0, 2, plant.n, n_theta - 1) + ((q, q + 4, n_theta - 2) if kind == "quadratic" else ())
+    for i in checked:
         e = np.zeros(n_theta)
         e[i] = 1e-6
         fd = (float(f(theta + e)[0]) - float(f(theta - e)[0])) / 2e-6
@@ -104,3 +106,16 @@ def test_policy_ceiling_treats_a_dropped_pole_as_absorbing_at_cost_one(ceiling):
     f, n_theta = ceiling.rollout_objective(plant, TipCost(plant, reference.S), "linear", 1, rollouts)
     J, g = f(np.ones(n_theta))
     assert float(J) == 1.0 and np.all(np.asarray(g) == 0)
+
+
+def test_policy_ceiling_runs_end_to_end_at_a_tiny_size_and_reuses_finished_runs(ceiling, tmp_path, capsys):
+    argv = ["--Hr", "1", "--n-train", "2", "--train-seconds", "1.5", "--seconds", "1.5", "--n-eval", "2",
+            "--maxiter", "3", "--out", str(tmp_path)]
+    assert ceiling.main(argv) == 0
+    lines = (tmp_path / "records.jsonl").read_text().splitlines()
+    table = (tmp_path / "policy_ceiling_2.md").read_text()
+    assert len(lines) == 1 and "| 1 | linear |" in table
+    assert ceiling.main(argv) == 0  # same settings: nothing is run again
+    assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 1
+    assert ceiling.main(argv[:-2] + ["--maxiter", "2", "--out", str(tmp_path)]) == 0  # other settings: a new run
+    assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 2
