@@ -36,6 +36,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from figure7 import HORIZON_SECONDS, load_records
 from scipy.optimize import minimize
 
 from gptrack_ctrl.cli import paper_problem
@@ -45,8 +46,6 @@ from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, n_pairs, pairwi
 from gptrack_ctrl.reference import LinearReference
 from gptrack_ctrl.regulator import LearnedTracker
 from gptrack_ctrl.simulate import TipCost, evaluate
-
-HORIZON_STEPS = 20  # the paper's receding horizon of the LQ tracker (3 s)
 
 
 def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: int, rng: np.random.Generator,
@@ -181,8 +180,9 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
     plant, reference, _ = paper_problem("cartpole")
     T_eval = round(args.seconds / plant.dt)
     T_train = round(args.train_seconds / plant.dt)
-    lq, sweep = tune_lq_tracker(plant, reference, Hr, horizon=HORIZON_STEPS, n_trajectories=args.n_eval,
-                                T=T_eval, rng=np.random.default_rng(args.eval_seed), pad_Hr=args.Hr_max)
+    lq, sweep = tune_lq_tracker(plant, reference, Hr, horizon=round(HORIZON_SECONDS / plant.dt),
+                                n_trajectories=args.n_eval, T=T_eval, rng=np.random.default_rng(args.eval_seed),
+                                pad_Hr=args.Hr_max)
     start = LinearPolicy.from_lq(lq)
     q, u_max = start.q, float(np.asarray(plant.u_max).ravel()[0])
     theta0 = start.params if kind == "linear" else QuadraticPolicy.from_linear(start).params
@@ -245,9 +245,7 @@ def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list
 
 def figure7_ratios(path: Path) -> dict[tuple[int, str], list[float]]:
     """Learned/LQ H=20 ratios per (Hr, policy) from a ``figure7.py`` ``records.jsonl``, if there is one."""
-    if not path.exists():
-        return {}
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    recs = load_records(path)
     lq = {r["Hr"]: r["mean"] for r in recs if r.get("kind") == "lq" and r.get("controller") == "LQ H=20"}
     out: dict[tuple[int, str], list[float]] = {}
     for r in recs:
@@ -275,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records_path = out / "records.jsonl"
-    records = [json.loads(line) for line in records_path.read_text().splitlines()] if records_path.exists() else []
+    records = load_records(records_path)
     mine = settings(args)
     same = [r for r in records if all(r.get(k) == v for k, v in mine.items())]
     done = {(r["Hr"], r["policy"]) for r in same}

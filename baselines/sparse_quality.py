@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from gptrack_ctrl.cli import paper_problem
-from gptrack_ctrl.dynamics import DynamicsModel, training_pairs
+from gptrack_ctrl.dynamics import DynamicsModel, _gp_columns, _state_inputs, training_pairs
 from gptrack_ctrl.gp import GPModel
 from gptrack_ctrl.lq import design_lq_tracker
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
@@ -27,7 +27,6 @@ from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.regulator import SelfTuningRegulator, _RandomInputs
 from gptrack_ctrl.simulate import simulate
 
-STATE_INPUTS = (1, 2, 3, 4, 5)
 MODELS = ("exact", "random:100", "random:200", "upright:100", "recent:100", "optimised:100")
 
 
@@ -65,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     rollouts = [stc._rollout(_RandomInputs(plant, rng), 15, rng, i) for i in range(8)]
     rollouts += [stc._rollout(lq, 60, rng, 1) for _ in range(args.lq_rollouts)]
     X, Y = training_pairs([t.x for t in rollouts], [t.u for t in rollouts])
-    X = X[:, [*STATE_INPUTS, plant.n]]
+    state_inputs = _state_inputs(stc.state_inputs, plant.n)                 # the states the learner's GP sees
+    X = X[:, _gp_columns(state_inputs, plant.n, plant.m)]
     mean0, cov0 = stc.initial_belief()
     H = stc.H
     true = [simulate(plant, lq, stc.train_references[0].sample(H + Hr, rng), stc.x0_std * rng.standard_normal(6),
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> None:
         t0 = time.perf_counter()
         gp = fit_model(kind, X, Y)
         seconds = time.perf_counter() - t0
-        model = DynamicsModel(gp, plant.n, plant.m, state_inputs=STATE_INPUTS)
+        model = DynamicsModel(gp, plant.n, plant.m, state_inputs=state_inputs)
         value = long_term_cost(policy, model, reference, stc.cost, mean0, cov0, H) / H
         print(f"| {kind} | {value:.3f} | {gp.log_marginal_likelihood:.0f} | {seconds:.1f} |", flush=True)
 
