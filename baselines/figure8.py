@@ -13,7 +13,7 @@ tip distance against time for the reference, LQ and learned; the learning histor
 
     python baselines/figure8.py                                   # quadratic, seeds 0 1 2, the full protocol
     python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
-    python baselines/figure8.py --nmpc                            # NMPC (best LQ R) as a third controller
+    python baselines/figure8.py --policies --nmpc                 # NMPC (best LQ R, LQ terminal cost) beside LQ
     python baselines/figure8.py --replot                          # redraw from OUT/figure8.json
     python baselines/figure8.py --seeds 0 --iterations 1 --n-eval 2 --seconds 2 --out /tmp/f8   # smoke test
 """
@@ -32,7 +32,7 @@ import numpy as np
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
-from gptrack_ctrl.lq import tune_lq_tracker
+from gptrack_ctrl.lq import design_lq_tracker, tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, save_figure
 from gptrack_ctrl.regulator import SelfTuningRegulator
@@ -40,7 +40,7 @@ from gptrack_ctrl.simulate import TipCost, Trajectory, evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
 LQ_HORIZON_SECONDS = 5.0
-LQ_NAME, NMPC_NAME = "LQ H=100", "NMPC H=20"
+LQ_NAME, NMPC_NAME = "LQ H=100", "NMPC H=20"  # the NMPC record says which terminal cost it had
 NMPC_HORIZON, NMPC_SUBSTEPS = 20, 3
 R_GRID = np.logspace(-3, -1, 9)
 
@@ -61,8 +61,13 @@ def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: in
             "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
 
 
-def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool) -> dict:
-    """Tune the best-R LQ tracker on the true plant, evaluate it (and NMPC with its R)."""
+def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool,
+                  nmpc_tail: int = 0) -> dict:
+    """Tune the best-R LQ tracker on the true plant, evaluate it (and NMPC with its R).
+
+    With ``nmpc_tail > 0`` the NMPC's terminal cost is the value matrix of the ``nmpc_tail``-step LQ law
+    (same Q, R, reference) on the linearisation: 20 nonlinear steps and an LQ tail.
+    """
     plant, reference, Hr = paper_problem("double")
     T, H = round(seconds / plant.dt), round(LQ_HORIZON_SECONDS / plant.dt)
     t0 = time.perf_counter()
@@ -73,12 +78,17 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
            LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std)}
     if nmpc:
         c = plant.tracking_output
-        ctrl = design_nmpc_tracker(plant, Hr, Q=np.outer(c, c), R=sweep.best_R, reference=reference,
-                                   horizon=NMPC_HORIZON, u_max=plant.u_max, substeps=NMPC_SUBSTEPS)
+        Q = np.outer(c, c)
+        tail = None if nmpc_tail <= 0 else design_lq_tracker(plant.linearize(), Hr, Q=Q, R=sweep.best_R,
+                                                              reference=reference, horizon=nmpc_tail)
+        ctrl = design_nmpc_tracker(plant, Hr, Q=Q, R=sweep.best_R, reference=reference, horizon=NMPC_HORIZON,
+                                   u_max=plant.u_max, substeps=NMPC_SUBSTEPS, terminal=tail)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NMPCSolverWarning)
             out[NMPC_NAME] = _evaluate(NMPC_NAME, ctrl, plant, reference, n_eval, T, eval_seed, x0_std)
         out[NMPC_NAME]["solver_failures"] = int(ctrl.failures)
+        out[NMPC_NAME]["terminal_lq_steps"] = max(nmpc_tail, 0)
+        out[NMPC_NAME]["solve_ms_median"] = 1e3 * float(np.median(ctrl.solve_times))
     return out
 
 
@@ -106,7 +116,9 @@ def tables(records: list[dict]) -> str:
             f"{lq['falls']}/{len(lq['costs'])} | 1 | - | - |"]
     if NMPC_NAME in base:
         nm = base[NMPC_NAME]
-        rows.append(f"| {NMPC_NAME} | - | {nm['mean']:.4f} | {nm['stderr']:.4f} | {nm['falls']}/{len(nm['costs'])} | "
+        tail = nm.get("terminal_lq_steps", 0)
+        name = f"{NMPC_NAME} + LQ tail {tail}" if tail else NMPC_NAME
+        rows.append(f"| {name} | - | {nm['mean']:.4f} | {nm['stderr']:.4f} | {nm['falls']}/{len(nm['costs'])} | "
                     f"{nm['mean'] / lq['mean']:.2f} | - | - |")
     learned = sorted((r for r in records if r["kind"] == "learned"), key=lambda r: (r["policy"], r["seed"]))
     for r in learned:
@@ -160,6 +172,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--learner-options", metavar="JSON", default="{}",
                     help="extra SelfTuningRegulator keywords, e.g. '{\"n_inducing\": 200}'")
     ap.add_argument("--nmpc", action="store_true", help="also NMPC with the best LQ R (horizon 20 steps)")
+    ap.add_argument("--nmpc-tail", type=int, default=80,
+                    help="steps of the LQ law whose value matrix is the NMPC's terminal cost (80: with the 20 "
+                         "NMPC steps, the LQ's 100; 0: no terminal cost)")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each reference in s (20)")
     ap.add_argument("--x0-std", type=float, default=0.01, help="std of the evaluation start about upright (0.01)")
@@ -180,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         options = json.loads(args.learner_options)
         common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std}
         print("tuning the LQ baseline ...", flush=True)
-        records = [baseline_task(**common, nmpc=args.nmpc)]
+        records = [baseline_task(**common, nmpc=args.nmpc, nmpc_tail=args.nmpc_tail)]
         tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options, **common}
                  for p in args.policies for s in args.seeds]
         with make_executor(jobs=args.jobs) as ex:

@@ -13,9 +13,14 @@ references, beside the LQ tracker it started from. It is a local search from LQ,
 of the objective that its gradient does not see. What it shows is how much better than LQ a policy of the class
 can be made with a perfect model on a given number of references, and at what cost in falls on new ones.
 
+``--angle-weight W`` adds ``W max(0, |angle| - margin)^2`` per link and step to the search's objective (not to
+the evaluation's): a smooth warning of a near fall that the gradient does see, so that the search can trade
+cost for a margin to falling.
+
     python baselines/policy_ceiling.py                       # Hr 1..7, linear policy
     python baselines/policy_ceiling.py --Hr 1 3 6 --policies linear quadratic
     python baselines/policy_ceiling.py --Hr 1 3 5 --n-train 80 --maxiter 150   # more training references
+    python baselines/policy_ceiling.py --Hr 1 3 5 --angle-weight 5 --angle-margin 0.6   # fall-aware search
     python baselines/policy_ceiling.py --Hr 1 --n-train 2 --train-seconds 3 --seconds 3 --n-eval 2 --out /tmp/c
 
 It uses the Figure 7 protocol (cart-pole, first-order reference from rest, 20 evaluation references of 30 s
@@ -113,8 +118,8 @@ def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
     return v + rest[0]
 
 
-def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]]
-                      ) -> tuple[ca.Function, int]:
+def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]],
+                      angle_margin: float | None = None, angle_weight: float = 0.0) -> tuple[ca.Function, int]:
     """The search's objective over fixed rollouts, as one CasADi function with its exact gradient.
 
     Parameters
@@ -128,11 +133,16 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
     rollouts : list of dict
         From :func:`draw_rollouts`; the policy sees ``x + noise_std v`` and the preview, the plant adds
         ``noise_std w``.
+    angle_margin : float, optional
+        With ``angle_weight > 0``, each step also costs ``angle_weight * max(0, |angle| - angle_margin)^2`` per
+        link angle: a smooth warning of a near fall, which the saturating cost alone hardly sees (a fallen step
+        costs the penalty at ``pi/2``).
+    angle_weight : float
 
     Returns
     -------
     f : casadi.Function
-        ``theta -> (mean average stage cost, gradient)``.
+        ``theta -> (mean average stage cost (plus penalty), gradient)``.
     n_theta : int
         Number of policy parameters.
     """
@@ -152,9 +162,16 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
     c = 1 - ca.exp(-0.5 * ca.sumsqr(e) / cost.sigma_c**2)
     # A dropped link is absorbing, at cost 1: the evaluation counts the rollout as a fall whatever follows, and
     # the gradient through a spinning pole (chaotic over tens of steps) would only mislead the search.
-    fallen = ca.mmax(ca.fabs(x[list(plant.angle_indices)])) > np.pi / 2
+    tilt = ca.fabs(x[list(plant.angle_indices)])
+    fallen = ca.mmax(tilt) > np.pi / 2
+    fallen_c = 1.0
+    if angle_weight > 0:
+        if angle_margin is None or not 0 < angle_margin < np.pi / 2:
+            raise ValueError(f"angle_margin must lie in (0, pi/2), got {angle_margin}")
+        c = c + angle_weight * ca.sumsqr(ca.fmax(tilt - angle_margin, 0))
+        fallen_c = 1.0 + angle_weight * len(plant.angle_indices) * (np.pi / 2 - angle_margin) ** 2
     step = ca.Function("step", [x, prev, v, w, theta],
-                       [ca.if_else(fallen, x, plant.F(x, u) + sigma * w), ca.if_else(fallen, 1.0, c)])
+                       [ca.if_else(fallen, x, plant.F(x, u) + sigma * w), ca.if_else(fallen, fallen_c, c)])
     T = rollouts[0]["v"].shape[0]
     roll = step.mapaccum("roll", T)
     th = ca.MX.sym("theta", n_theta)
@@ -189,7 +206,7 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
     cost = TipCost(plant, reference.S)
-    f, _ = rollout_objective(plant, cost, kind, Hr, rollouts)
+    f, _ = rollout_objective(plant, cost, kind, Hr, rollouts, args.angle_margin, args.angle_weight)
     calls = []
 
     def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
@@ -221,7 +238,23 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
 def settings(args: argparse.Namespace) -> dict[str, Any]:
     """The settings that make a run: a record with other settings is not reused."""
     return {"n_train": args.n_train, "train_seconds": args.train_seconds, "maxiter": args.maxiter,
-            "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "Hr_max": args.Hr_max}
+            "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "Hr_max": args.Hr_max,
+            "angle_weight": args.angle_weight, "angle_margin": args.angle_margin if args.angle_weight else None}
+
+
+# Settings added after the first runs, with the value those runs had.
+_EARLIER = {"angle_weight": 0.0, "angle_margin": None}
+
+
+def same_settings(record: dict[str, Any], mine: dict[str, Any]) -> bool:
+    """Whether a record was made with the settings ``mine``."""
+    return all(record.get(k, _EARLIER.get(k)) == v for k, v in mine.items())
+
+
+def table_name(args: argparse.Namespace) -> str:
+    """File name of the table of the runs made with these settings."""
+    penalty = f"_angle{args.angle_weight:g}at{args.angle_margin:g}" if args.angle_weight else ""
+    return f"policy_ceiling_{args.n_train}{penalty}.md"
 
 
 def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list[float]]) -> str:
@@ -266,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation (12345)")
     ap.add_argument("--Hr-max", type=int, default=7, help="references padded to this preview, as in figure7.py")
     ap.add_argument("--maxiter", type=int, default=200, help="L-BFGS-B iterations (200)")
+    ap.add_argument("--angle-weight", type=float, default=0.0,
+                    help="weight of the near-fall penalty max(0, |angle| - margin)^2 in the search (0: none)")
+    ap.add_argument("--angle-margin", type=float, default=0.6, help="angle (rad) where the penalty starts (0.6)")
     ap.add_argument("--figure7", default="results/figure7/records.jsonl",
                     help="figure7.py records whose learned ratios are shown beside the ceiling")
     ap.add_argument("--out", default="results/policy_ceiling", help="output folder (results/policy_ceiling)")
@@ -275,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     records_path = out / "records.jsonl"
     records = load_records(records_path)
     mine = settings(args)
-    same = [r for r in records if all(r.get(k) == v for k, v in mine.items())]
+    same = [r for r in records if same_settings(r, mine)]
     done = {(r["Hr"], r["policy"]) for r in same}
     for kind in args.policies:
         for Hr in args.Hr:
@@ -290,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             with records_path.open("a") as fh:
                 fh.write(json.dumps(rec) + "\n")
     table = summarise(same, figure7_ratios(Path(args.figure7)))
-    (out / f"policy_ceiling_{args.n_train}.md").write_text(table + "\n")
+    (out / table_name(args)).write_text(table + "\n")
     print(table)
     return 0
 

@@ -7,9 +7,13 @@ At every step the tracker solves, by multiple shooting on the plant's own discre
     \min_{u_0..u_{H-1},\; x_0..x_H} \; \sum_{k=0}^{H} \ell(x_k, r_k) + \sum_{k=0}^{H-1} u_k^T R u_k
     \quad \text{s.t.} \quad x_0 = x, \quad x_{k+1} = F(x_k, u_k), \quad |u_k| \le u_{max},
 
-and applies :math:`u_0`. The reference samples :math:`r_0 .. r_{H_r-1}` are the preview, used exactly;
-beyond it the reference is the filter mean :math:`r_{k+1} = A_f r_k` (certainty equivalence, as in the LQ
-tracker). Two stage costs:
+and applies :math:`u_0`. With a terminal weight :math:`P` (``terminal=``, e.g. the value matrix of an LQ
+tracker) the last stage :math:`\ell(x_H, r_H)` is replaced by :math:`z_H^T P z_H`, with
+:math:`z_H = [x_H; r_H; ...; r_{H+H_r-1}]` the augmented state at the end of the horizon: the LQ cost-to-go
+of the linearisation, which lets a short horizon stabilise a plant that needs a long one.
+
+The reference samples :math:`r_0 .. r_{H_r-1}` are the preview, used exactly; beyond it the reference is the
+filter mean :math:`r_{k+1} = A_f r_k` (certainty equivalence, as in the LQ tracker). Two stage costs:
 
 - ``cost="quadratic"``: the LQ objective :math:`\ell = (x_k - S r_k)^T Q (x_k - S r_k)`. On a linear plant with
   inactive input bounds this is the H-step problem of the receding-horizon LQ law (terminal weight
@@ -36,7 +40,7 @@ import numpy as np
 
 from ._checks import as_array, as_psd, as_vector, positive_int
 from .costs import SaturatingCost, TipTrackingCost
-from .lq import _check_R, _check_u_max
+from .lq import LQTracker, _check_R, _check_u_max
 from .plants import Plant
 from .reference import LinearReference
 from .simulate import default_cost
@@ -75,17 +79,27 @@ class NMPCSolverWarning(UserWarning):
 
 
 class _ShootingNLP:
-    """One multiple-shooting NLP ``min J(w; x0, r)`` with ``w = [x_0; u_0; x_1; u_1; ...; x_H]``, built once."""
+    """One multiple-shooting NLP ``min J(w; x0, r)`` with ``w = [x_0; u_0; x_1; u_1; ...; x_H]``, built once.
+
+    ``r`` holds ``r_0 .. r_{H + n_tail}``: with a terminal weight ``P`` over ``[x_H; r_H; ...; r_{H+Hr-1}]`` the
+    ``n_tail = Hr - 1`` samples after ``r_H`` enter it, and ``z_H^T P z_H`` replaces the stage cost at ``H``.
+    """
 
     def __init__(self, F: ca.Function, stage: ca.Function, R: np.ndarray, n: int, m: int, p: int, H: int,
-                 u_max: np.ndarray, options: dict[str, Any]) -> None:
+                 u_max: np.ndarray, options: dict[str, Any], P: np.ndarray | None = None, Hr: int = 1) -> None:
         self.n, self.m, self.H = n, m, H
+        self.n_tail = 0 if P is None else Hr - 1
         w = ca.MX.sym("w", H * (n + m) + n)
         body = ca.reshape(w[: H * (n + m)], n + m, H)
         X, U = ca.horzcat(body[:n, :], w[H * (n + m):]), body[n:, :]
         x0 = ca.MX.sym("x0", n)
-        r = ca.MX.sym("r", p, H + 1)
-        J = ca.sum2(stage.map(H + 1)(X, r)) + ca.sum2(ca.sum1(U * ca.mtimes(ca.DM(R), U)))
+        r = ca.MX.sym("r", p, H + 1 + self.n_tail)
+        J = ca.sum2(ca.sum1(U * ca.mtimes(ca.DM(R), U)))
+        if P is None:
+            J = J + ca.sum2(stage.map(H + 1)(X, r))
+        else:
+            z_H = ca.vertcat(X[:, H], ca.vec(r[:, H:]))
+            J = J + ca.sum2(stage.map(H)(X[:, :H], r[:, :H])) + ca.bilin(ca.DM(P), z_H, z_H)
         gaps = F.map(H)(X[:, :-1], U) - X[:, 1:]
         nlp = {"x": w, "p": ca.veccat(x0, r), "f": J, "g": ca.veccat(X[:, 0] - x0, gaps)}
         # IPOPT backtracks from a trial point where the dynamics overflow: no need for CasADi's NaN warnings
@@ -105,7 +119,7 @@ class _ShootingNLP:
     def solve(self, x0: np.ndarray, r: np.ndarray, w0: np.ndarray, lam_x0: np.ndarray,
               lam_g0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Solve from ``w0`` (and multipliers); return ``w``, ``lam_x``, ``lam_g`` and IPOPT's stats."""
-        sol = self.solver(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=np.concatenate([x0, r.T.ravel()]),
+        sol = self.solver(x0=w0, lam_x0=lam_x0, lam_g0=lam_g0, p=np.concatenate([x0, r.ravel()]),
                           lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
         out = [np.asarray(sol[k], dtype=float).ravel() for k in ("x", "lam_x", "lam_g")]
         return out[0], out[1], out[2], self.solver.stats()
@@ -133,6 +147,8 @@ class NMPCTracker:
         ``"quadratic"`` or ``"tip"``.
     reference : LinearReference
         Predicts the reference beyond the preview by its filter mean.
+    terminal : ndarray [n + p*Hr, n + p*Hr] or None
+        Terminal weight on the augmented state at the end of the horizon, if any.
     failures : int
         Failed solves since construction (not cleared by :meth:`reset`).
     iterations : int
@@ -142,11 +158,12 @@ class NMPCTracker:
     """
 
     def __init__(self, quadratic: _ShootingNLP, tip: _ShootingNLP | None, *, Hr: int, p: int,
-                 reference: LinearReference, Q: np.ndarray, R: np.ndarray, u_max: np.ndarray, dt: float) -> None:
+                 reference: LinearReference, Q: np.ndarray, R: np.ndarray, u_max: np.ndarray, dt: float,
+                 terminal: np.ndarray | None = None) -> None:
         self._quadratic, self._tip = quadratic, tip
         self.Hr, self.n, self.m, self.p = Hr, quadratic.n, quadratic.m, p
         self.horizon, self.dt = quadratic.H, dt
-        self.reference, self.Q, self.R, self.u_max = reference, Q, R, u_max
+        self.reference, self.Q, self.R, self.u_max, self.terminal = reference, Q, R, u_max, terminal
         self.cost = "quadratic" if tip is None else "tip"
         self.failures, self.iterations = 0, 0
         self.solve_times: list[float] = []
@@ -163,15 +180,19 @@ class NMPCTracker:
         return None if self._plan is None else (self._plan[0].copy(), self._plan[1].copy())
 
     def reference_trajectory(self, preview: object) -> np.ndarray:
-        """Reference samples ``r_0 .. r_H`` [H+1, p]: the preview, then the filter mean ``r_{k+1} = A_f r_k``."""
+        """Reference samples ``r_0 .. r_L`` [L+1, p]: the preview, then the filter mean ``r_{k+1} = A_f r_k``.
+
+        ``L = H``, or ``H + Hr - 1`` with a terminal weight (whose augmented state holds ``r_H .. r_{H+Hr-1}``).
+        """
         pv = np.asarray(preview, dtype=float)
         if pv.ndim == 1 and pv.size == self.Hr * self.p:
             pv = pv.reshape(self.Hr, self.p)
         pv = as_array("preview", pv, (self.Hr, self.p))
-        r = np.empty((self.horizon + 1, self.p))
-        k = min(self.Hr, self.horizon + 1)
+        L = self.horizon + self._quadratic.n_tail
+        r = np.empty((L + 1, self.p))
+        k = min(self.Hr, L + 1)
         r[:k] = pv[:k]
-        for j in range(k, self.horizon + 1):
+        for j in range(k, L + 1):
             r[j] = self.reference.A_f @ r[j - 1]
         return r
 
@@ -239,7 +260,7 @@ class NMPCTracker:
     def __repr__(self) -> str:
         R = f"R={self.R[0, 0]:.3g}" if self.m == 1 else f"diag(R)={np.diag(self.R).tolist()}"
         return (f"NMPCTracker(n={self.n}, m={self.m}, p={self.p}, Hr={self.Hr}, horizon={self.horizon}, "
-                f"cost={self.cost!r}, {R}, failures={self.failures})")
+                f"cost={self.cost!r}, {R}, terminal={self.terminal is not None}, failures={self.failures})")
 
 
 def _shift(v: np.ndarray, block: int) -> np.ndarray:
@@ -281,7 +302,7 @@ def _tip_stage(plant: Plant, S: np.ndarray) -> ca.Function:
 
 def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, reference: LinearReference, horizon: int,
                         u_max: object = None, cost: str = "quadratic", substeps: int | None = None,
-                        solver_options: dict[str, Any] | None = None) -> NMPCTracker:
+                        terminal: object = None, solver_options: dict[str, Any] | None = None) -> NMPCTracker:
     r"""Nonlinear MPC tracker with preview on the plant's symbolic model.
 
     Solves, at every step, the H-step problem
@@ -292,7 +313,8 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
 
     by multiple shooting (states and inputs are both decision variables, the dynamics are equality
     constraints) with IPOPT, and applies :math:`u_0`; :math:`r_0 .. r_{H_r-1}` is the preview and
-    :math:`r_{k+1} = A_f r_k` beyond it.
+    :math:`r_{k+1} = A_f r_k` beyond it. With ``terminal`` the stage at :math:`k = H` is replaced by
+    :math:`z_H^T P z_H` on the augmented state :math:`z_H = [x_H; r_H; ...; r_{H+H_r-1}]`.
 
     Parameters
     ----------
@@ -319,6 +341,13 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
     substeps : int, optional
         RK4 substeps of the prediction model; default the plant's own (``plant.F``, exact). Fewer substeps
         make each solve cheaper: on the cart-pole 3 substeps (50 ms) stay within 1e-4 of ``plant.F``.
+    terminal : LQTracker or array_like [n + p*Hr, n + p*Hr], optional
+        Terminal weight ``P``: an LQ tracker's value matrix :attr:`LQTracker.P` (the tracker itself may be
+        passed; its ``Hr``, ``n`` and ``p`` must match) or a symmetric PSD matrix. With the ``P`` of a
+        receding-horizon LQ tracker of horizon ``H_P`` designed with the same ``Q``, ``R`` and reference, the
+        quadratic NMPC on a linear plant gives that law's input for horizon ``H + H_P``; on a nonlinear plant it
+        is the linearisation's cost-to-go after ``H`` nonlinear steps. Both NLPs use it with ``cost="tip"``.
+        Default: none (the stage cost at ``H``).
     solver_options : dict, optional
         IPOPT options overriding :data:`IPOPT_OPTIONS` (e.g. ``{"max_iter": 50}``).
 
@@ -332,7 +361,8 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
         If ``plant`` is not a ``Plant`` or ``reference`` not a ``LinearReference``.
     ValueError
         If ``Hr``/``horizon`` are not positive, ``Q``/``R``/``u_max`` have the wrong shape or sign,
-        ``reference.n != plant.n`` or ``cost`` is unknown.
+        ``reference.n != plant.n``, ``cost`` is unknown, or ``terminal`` does not match
+        ``[n + p*Hr, n + p*Hr]`` or is not symmetric PSD.
 
     Examples
     --------
@@ -364,9 +394,22 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
     options = dict(solver_options or {})
     F = plant.discretize(substeps)
     S = np.asarray(reference.S, dtype=float)
-    quadratic = _ShootingNLP(F, _quadratic_stage(Q, S), R, n, m, reference.p, horizon, u_max, options)
+    P = _check_terminal(terminal, Hr, n, reference.p)
+    quadratic = _ShootingNLP(F, _quadratic_stage(Q, S), R, n, m, reference.p, horizon, u_max, options, P, Hr)
     tip = None if cost == "quadratic" else _ShootingNLP(F, _tip_stage(plant, S), R, n, m, reference.p, horizon,
-                                                        u_max, options)
+                                                        u_max, options, P, Hr)
     return NMPCTracker(quadratic, tip, Hr=Hr, p=reference.p, reference=reference, Q=Q, R=R, u_max=u_max,
-                       dt=plant.dt)
+                       dt=plant.dt, terminal=P)
+
+
+def _check_terminal(terminal: object, Hr: int, n: int, p: int) -> np.ndarray | None:
+    """The terminal weight as a PSD matrix over ``[x; r_k; ...; r_{k+Hr-1}]`` (an LQ tracker's ``P``), or None."""
+    if terminal is None:
+        return None
+    if isinstance(terminal, LQTracker):
+        if (terminal.Hr, terminal.n, terminal.p) != (Hr, n, p):
+            raise ValueError(f"terminal LQ tracker has (Hr, n, p) = {(terminal.Hr, terminal.n, terminal.p)}, the "
+                             f"NMPC tracker {(Hr, n, p)}")
+        terminal = terminal.P
+    return as_psd("terminal", terminal, n + p * Hr)
 

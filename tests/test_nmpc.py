@@ -49,8 +49,12 @@ def linear_cartpole(cartpole: CartPole) -> Plant:
                           u_max=1e3, tracking_output=cartpole.tracking_output, name="LinearCartPole")
 
 
-def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q):
+@pytest.mark.parametrize("kind", ["first order", "sinusoid"])
+def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q, kind):
+    # the sinusoid's samples are [position, rate] (p = 2), which checks how the samples are laid out in the NLP
     plant = linear_cartpole
+    if kind == "sinusoid":
+        reference = LinearReference.sinusoid(0.8, plant.dt, 0.6, cart_position_map(4, 2))
     lq = design_lq_tracker(plant.linearize(), Hr, Q=Q, R=1e-2, reference=reference, horizon=H, u_max=plant.u_max)
     nmpc = design_nmpc_tracker(plant, Hr, Q=Q, R=1e-2, reference=reference, horizon=H)
     rng = np.random.default_rng(0)
@@ -62,6 +66,27 @@ def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q):
         np.testing.assert_allclose(u_nmpc, u_lq, rtol=0, atol=1e-6)
         x = plant.step(x, u_lq)
     assert nmpc.failures == 0
+
+
+def test_terminal_lq_weight_lengthens_the_horizon(linear_cartpole, reference, Q):
+    # On a linear plant, H nonlinear-model steps followed by the cost-to-go of an H_P-step LQ law are the
+    # (H + H_P)-step problem: the NMPC input equals that receding-horizon LQ input.
+    plant, H_P = linear_cartpole, 15
+    sys = plant.linearize()
+    tail = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H_P)
+    lq = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H + H_P, u_max=plant.u_max)
+    short = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H)
+    nmpc = design_nmpc_tracker(plant, Hr, Q=Q, R=1e-2, reference=reference, horizon=H, terminal=tail)
+    rng = np.random.default_rng(1)
+    r = reference.stationary().sample(6 + Hr, rng)
+    x = 0.1 * rng.standard_normal(4)
+    for k in range(6):
+        u_lq, u_nmpc = lq(x, r[k:k + Hr]), nmpc(x, r[k:k + Hr])
+        assert np.abs(u_lq - short(x, r[k:k + Hr])).max() > 1e-4  # the terminal weight changes the input
+        np.testing.assert_allclose(u_nmpc, u_lq, rtol=0, atol=1e-6)
+        x = plant.step(x, u_lq)
+    assert nmpc.failures == 0
+    np.testing.assert_array_equal(nmpc.terminal, tail.P)
 
 
 def test_reference_beyond_preview_is_filter_mean(cartpole, reference, Q):
@@ -175,6 +200,13 @@ def test_bad_arguments(cartpole, reference, Q):
             0.9, 1.0, cart_position_map(6)), horizon=H)
     with pytest.raises(TypeError, match="plant"):
         design_nmpc_tracker(object(), Hr, Q=Q, R=1e-2, reference=reference, horizon=H)
+    with pytest.raises(ValueError, match="terminal"):
+        design_nmpc_tracker(cartpole, Hr, Q=Q, R=1e-2, reference=reference, horizon=H, terminal=np.eye(4))
+    with pytest.raises(ValueError, match="terminal"):
+        design_nmpc_tracker(cartpole, Hr, Q=Q, R=1e-2, reference=reference, horizon=H, terminal=-np.eye(7))
+    other = design_lq_tracker(cartpole.linearize(), Hr + 1, Q=Q, R=1e-2, reference=reference, horizon=H)
+    with pytest.raises(ValueError, match="terminal LQ tracker"):
+        design_nmpc_tracker(cartpole, Hr, Q=Q, R=1e-2, reference=reference, horizon=H, terminal=other)
     nmpc = design_nmpc_tracker(cartpole, Hr, Q=Q, R=1e-2, reference=reference, horizon=H, substeps=3)
     with pytest.raises(ValueError, match="preview"):
         nmpc(np.zeros(4), np.zeros((2, 1)))
