@@ -119,3 +119,35 @@ def test_policy_ceiling_runs_end_to_end_at_a_tiny_size_and_reuses_finished_runs(
     assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 1
     assert ceiling.main(argv[:-2] + ["--maxiter", "2", "--out", str(tmp_path)]) == 0  # other settings: a new run
     assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 2
+    assert ceiling.main(argv + ["--angle-weight", "1"]) == 0  # the near-fall penalty is a setting too
+    assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 3
+    assert "| 1 | linear |" in (tmp_path / "policy_ceiling_2_angle1at0.6.md").read_text()
+
+
+def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(ceiling):
+    from gptrack_ctrl.cli import paper_problem
+    from gptrack_ctrl.lq import design_lq_tracker
+    from gptrack_ctrl.policies import LinearPolicy
+    from gptrack_ctrl.regulator import LearnedTracker
+    from gptrack_ctrl.simulate import TipCost, evaluate
+
+    plant, reference, _ = paper_problem("cartpole")
+    Hr, T, n, weight, margin = 1, 30, 2, 3.0, 0.02
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=3e-3, reference=reference, horizon=20,
+                           u_max=plant.u_max)
+    theta = LinearPolicy.from_lq(lq).params
+    tracker = LearnedTracker(ceiling.as_policy("linear", theta, plant.n + Hr, plant.u_max), n=plant.n, p=1, Hr=Hr,
+                             dt=plant.dt)
+    table = evaluate({"searched": tracker}, plant, reference.stationary(), n, T, np.random.default_rng(5),
+                     keep_trajectories=True)
+    tilt = np.abs(np.concatenate([tr.x[:-1, list(plant.angle_indices)] for tr in table.trajectories["searched"]]))
+    penalty = weight * np.mean(np.sum(np.maximum(tilt - margin, 0) ** 2, axis=1))
+    assert penalty > 1e-4 and not table.fell.any()
+    rollouts = ceiling.draw_rollouts(plant, reference.stationary(), n, T, Hr, np.random.default_rng(5))
+    cost = TipCost(plant, reference.S)
+    plain, _ = ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts)
+    warned, _ = ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts, margin, weight)
+    assert float(warned(theta)[0]) - float(plain(theta)[0]) == pytest.approx(penalty, rel=1e-6)
+    with pytest.raises(ValueError, match="angle_margin"):
+        ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts, 2.0, weight)
