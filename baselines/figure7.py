@@ -47,6 +47,7 @@ from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, plot_preview_sweep, save_figure
+from gptrack_ctrl.regulator import POLICIES as LEARNER_POLICIES
 from gptrack_ctrl.regulator import SelfTuningRegulator
 from gptrack_ctrl.simulate import evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
@@ -55,7 +56,7 @@ HORIZON_SECONDS = 3.0  # the paper's receding horizon: 20 steps of 0.15 s
 LQ_NAMES = ("LQ H=20", "LQ inf")
 NMPC_NAME = "NMPC H=20"
 NMPC_SUBSTEPS = 3  # RK4 substeps of the NMPC prediction model (within 1e-4 of the plant's 75)
-POLICIES = ("linear", "quadratic")
+POLICIES = ("linear", "quadratic")  # the paper's; --policies may add the learner's other ones
 #: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: a worker that has compiled a few dozen JAX shapes can run out of memory (seen in a 54-fit ablation)
@@ -190,7 +191,7 @@ def summarise(records: list[dict], args: dict, out: Path) -> str:
     Hrs = sorted({r["Hr"] for r in records})
     found = {r["controller"] for r in records if r["kind"] == "lq"}
     lq_names = [n for n in LQ_NAMES if n in found] + sorted(found - set(LQ_NAMES))
-    policies = [p for p in POLICIES if any(r["kind"] == "learned" and r["controller"] == p for r in records)]
+    policies = [p for p in LEARNER_POLICIES if any(r["kind"] == "learned" and r["controller"] == p for r in records)]
     lq = {(r["Hr"], r["controller"]): r for r in records if r["kind"] == "lq"}
     learned = {(Hr, p): sorted((r for r in records if r["kind"] == "learned" and r["Hr"] == Hr
                                 and r["controller"] == p), key=lambda r: r["seed"])
@@ -293,8 +294,8 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
-    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=POLICIES,
-                    help="learned policy structures (both); none: LQ only")
+    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=LEARNER_POLICIES,
+                    help="learned policy structures (linear and quadratic); none: LQ only")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
     ap.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs (8)")
     ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")

@@ -26,6 +26,8 @@ KINDS: dict[str, tuple[str, str]] = {
     "LearnedTracker": ("gptrack_ctrl.regulator", "LearnedTracker"),
     "LinearPolicy": ("gptrack_ctrl.policies", "LinearPolicy"),
     "QuadraticPolicy": ("gptrack_ctrl.policies", "QuadraticPolicy"),
+    "SaturatedLinearPolicy": ("gptrack_ctrl.policies", "SaturatedLinearPolicy"),
+    "SaturatedQuadraticPolicy": ("gptrack_ctrl.policies", "SaturatedQuadraticPolicy"),
     "KalmanObserver": ("gptrack_ctrl.estimate", "KalmanObserver"),
     "UnscentedObserver": ("gptrack_ctrl.estimate", "UnscentedObserver"),
     "OutputFeedback": ("gptrack_ctrl.estimate", "OutputFeedback"),

@@ -22,7 +22,7 @@ from .compilation_cache import enable_compilation_cache
 from .lq import tune_lq_tracker
 from .plants import CartPole, DoubleCartPole, Plant
 from .reference import LinearReference, cart_position_map
-from .regulator import SelfTuningRegulator
+from .regulator import POLICIES, SelfTuningRegulator
 from .simulate import ZeroController, evaluate
 
 
@@ -153,8 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--plant", choices=("cartpole", "double"), default="cartpole",
                       help="the paper's single or double cart-pole and its reference")
     cmp_.add_argument("--Hr", type=_bounded(int, 1), default=3, help="preview samples (the double cart-pole uses 1)")
-    cmp_.add_argument("--policy", choices=("linear", "quadratic"), default=None,
-                      help="learned policy (default: the paper's for the plant, cartpole linear and double quadratic)")
+    cmp_.add_argument("--policy", choices=POLICIES, default=None,
+                      help="learned policy (default: the paper's for the plant, cartpole linear and double quadratic; "
+                           "saturated*: clipped at u_max like the LQ tracker)")
     cmp_.add_argument("--seed", type=_bounded(int, 0), default=0, help="seed of the learner and the evaluation")
     cmp_.add_argument("--iterations", type=_bounded(int, 0), default=8,
                       help="learning iterations after the random inputs")

@@ -192,7 +192,7 @@ class LQTracker:
         the reference's own predict): the linear-Gaussian counterpart of
         :func:`gptrack_ctrl.propagate.predict_trajectory` for a learned policy under its GP model.
 
-        A learned ``policy`` (``LinearPolicy``/``QuadraticPolicy`` on the same ``x_tr``) instead:
+        A learned ``policy`` (any of the package's policies on the same ``x_tr``) instead:
         :math:`x^{tr}_{k+1} = A_{tr} x^{tr}_k + B_{tr} u_k + [0; B_r] n_k` with the policy's exact moments of
         :math:`u_k` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`, the joint of :math:`(x^{tr}_k, u_k)`
         treated as Gaussian (moment matching, as in the learned propagation). So a learned policy can be
@@ -206,7 +206,7 @@ class LQTracker:
             Start belief over ``x_tr``.
         H : int
             Steps.
-        policy : LinearPolicy or QuadraticPolicy, optional
+        policy : Policy, optional
             The law to propagate; this tracker's own when omitted.
 
         Returns

@@ -340,7 +340,7 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
         quadratic cost is :math:`d^2`: the same ``R`` weighs the input 8 times less against tracking.
     substeps : int, optional
         RK4 substeps of the prediction model; default the plant's own (``plant.F``, exact). Fewer substeps
-        make each solve cheaper: on the cart-pole 3 substeps (50 ms) stay within 1e-4 of ``plant.F``.
+        make each solve cheaper: on the cart-pole 3 substeps (of 50 ms each) stay within 1e-4 of ``plant.F``.
     terminal : LQTracker or array_like [n + p*Hr, n + p*Hr], optional
         Terminal weight ``P``: an LQ tracker's value matrix :attr:`LQTracker.P` (the tracker itself may be
         passed; its ``Hr``, ``n`` and ``p`` must match) or a symmetric PSD matrix. With the ``P`` of a

@@ -27,7 +27,7 @@ class OptimizationResult:
 
     Attributes
     ----------
-    policy : LinearPolicy or QuadraticPolicy
+    policy : Policy
         Best policy found (the initial one if nothing improved on it).
     value : float
         Its expected H-step cost (robust cost with ``perturbations``).
@@ -64,7 +64,7 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
 
     Parameters
     ----------
-    policy : LinearPolicy or QuadraticPolicy
+    policy : Policy
         Initial policy (warm start).
     model, reference, cost, mean0, cov0, H
         As for :func:`~gptrack_ctrl.propagate.long_term_cost`.

@@ -1,11 +1,19 @@
-"""Learned policies on the augmented state, ``u = u_max * sin(v)``, and their Gaussian moments.
+"""Learned policies on the augmented state and their Gaussian moments.
 
-Two policies (pilco-matlab's ``conlin``/``conQuad`` followed by ``gSin``):
+Two sine-squashed policies ``u = u_max * sin(v)`` (pilco-matlab's ``conlin``/``conQuad`` followed by ``gSin``):
 
 - :class:`LinearPolicy`: ``v = K x_tr + b``;
 - :class:`QuadraticPolicy`: ``v = K x_tr + L z_tr + b`` with ``z_tr`` the pairwise products
   ``x_i x_j`` (``i <= j``) in row-major upper-triangle order, i.e. the order of ``numpy.triu_indices(q)``:
   ``(0,0), (0,1), ..., (0,q-1), (1,1), (1,2), ..., (q-1,q-1)``.
+
+and two clipped ones, the form of an LQ tracker with an input bound (one input):
+
+- :class:`SaturatedLinearPolicy`: ``u = clip(K x_tr + b, -u_max, u_max)``;
+- :class:`SaturatedQuadraticPolicy`: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``.
+
+The sine squashes every input below the linear law's (``sin v < v``), so the sine image of an LQ gain drops
+the pole where the clipped LQ law does not; the clipped classes hold the LQ law itself.
 
 For a Gaussian input ``x_tr ~ N(mean, cov)`` each policy returns ``(M, S, C)``: the mean ``E[u]`` [m], the
 covariance ``cov(u)`` [m, m] and the input-output covariance ``C = cov(x_tr, u)`` [q, m] (not premultiplied by
@@ -15,8 +23,11 @@ covariance ``cov(u)`` [m, m] and the input-output covariance ``C = cov(x_tr, u)`
 - Quadratic: the mean and covariance of ``v`` and ``cov(x_tr, v)`` are exact (Gaussian fourth moments,
   Isserlis); ``v`` is then moment-matched by a Gaussian jointly Gaussian with ``x_tr`` (as in PILCO) and the
   sine moments are taken under that Gaussian.
+- Saturated linear: ``v`` is exactly Gaussian and the clipped moments are the truncated-normal ones, so the
+  moments are exact (:func:`clip_moments`). Saturated quadratic: the clip of the moment-matched ``v``, as for
+  the sine.
 
-The maths is written once as pure JAX functions (:func:`sin_moments`, :func:`linear_moments`,
+The maths is written once as pure JAX functions (:func:`sin_moments`, :func:`linear_moments`, :func:`clip_moments`,
 :func:`quadratic_v_moments`, :func:`quadratic_moments`, :func:`pairwise_product_moments`), usable under
 ``jax.jit``/``jax.grad``/``jax.lax.scan`` with float64 inputs. The policy classes are JAX pytrees (the
 parameter arrays are the leaves, ``u_max`` is static), so a policy goes into a jitted function as it is::
@@ -39,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from jax.scipy.stats import norm
 
 from . import _io
 from ._checks import as_array, as_psd, as_vector, check_rng, positive_int, read_only_copy
@@ -46,7 +58,12 @@ from ._numpy_api import float64, numpy_api
 
 __all__ = [
     "LinearPolicy",
+    "POLICY_TYPES",
+    "Policy",
     "QuadraticPolicy",
+    "SaturatedLinearPolicy",
+    "SaturatedQuadraticPolicy",
+    "clip_moments",
     "linear_moments",
     "load_policy",
     "n_pairs",
@@ -174,6 +191,44 @@ def linear_moments(K: Array, b: Array, u_max: Array, mean: Array, cov: Array) ->
     return M, S, cov_xv * gain[None, :]
 
 
+def clip_moments(mean_v: Array, var_v: Array, u_max: Array) -> tuple[Array, Array, Array]:
+    r"""Exact moments of ``u = clip(v, -u_max, u_max)`` for one Gaussian ``v ~ N(mean_v, var_v)``.
+
+    With :math:`s = \sqrt{var_v}`, :math:`\alpha = (-u_{max} - \mu) / s`, :math:`\beta = (u_{max} - \mu) / s`
+    and :math:`Z = \Phi(\beta) - \Phi(\alpha)`, the probability that the bound is inactive:
+
+    - :math:`E[u] = u_{max} (\Phi(-\beta) - \Phi(\alpha)) + \mu Z + s (\phi(\alpha) - \phi(\beta))`;
+    - :math:`E[u^2] = u_{max}^2 (\Phi(\alpha) + \Phi(-\beta)) + (\mu^2 + s^2) Z
+      + s ((\mu - u_{max}) \phi(\alpha) - (\mu + u_{max}) \phi(\beta))`;
+    - :math:`cov(w, u) = cov(w, v) Z` for any ``w`` jointly Gaussian with ``v`` (Stein's lemma: the clip's
+      derivative is the indicator of the inactive bound).
+
+    Parameters
+    ----------
+    mean_v : Array []
+    var_v : Array []
+        Non-negative; a variance of 0 gives the deterministic clip (a 1e-300 floor keeps the gradient finite).
+    u_max : Array []
+
+    Returns
+    -------
+    M : Array []
+        ``E[u]``.
+    S : Array []
+        ``var(u)``.
+    Z : Array []
+        ``P(|v| < u_max)``, the gain of the input-output covariance.
+    """
+    s = jnp.sqrt(jnp.maximum(var_v, 0.0) + 1e-300)
+    alpha, beta = (-u_max - mean_v) / s, (u_max - mean_v) / s
+    pdf_a, pdf_b = norm.pdf(alpha), norm.pdf(beta)
+    low, high = norm.cdf(alpha), norm.cdf(-beta)  # P(v < -u_max), P(v > u_max)
+    Z = jnp.clip(1.0 - low - high, 0.0, 1.0)
+    M = u_max * (high - low) + mean_v * Z + s * (pdf_a - pdf_b)
+    M2 = u_max**2 * (low + high) + (mean_v**2 + s**2) * Z + s * ((mean_v - u_max) * pdf_a - (mean_v + u_max) * pdf_b)
+    return M, jnp.maximum(M2 - M**2, 0.0), Z
+
+
 def pairwise_product_moments(mean: Array, cov: Array) -> tuple[Array, Array, Array]:
     """Exact moments of the products ``z = [x_i x_j]_{i <= j}`` for ``x ~ N(mean, cov)`` (Isserlis).
 
@@ -281,8 +336,8 @@ def _check_u_max(u_max: object, m: int) -> np.ndarray:
     return arr
 
 
-class _SinePolicy:
-    """Shared machinery of the sine-squashed policies: a JAX pytree whose leaves are the parameter arrays.
+class _Policy:
+    """Shared machinery of the policies: a JAX pytree whose leaves are the parameter arrays.
 
     The pure methods (:meth:`jax_apply`, :meth:`jax_moments`) work on any leaves, concrete or traced, so a
     policy is passed to ``jax.jit``/``jax.grad`` as it is and the gradient is a policy of the same structure.
@@ -306,7 +361,7 @@ class _SinePolicy:
         return tuple(getattr(self, name) for name in self._fields), tuple(np.asarray(self.u_max).tolist())
 
     @classmethod
-    def tree_unflatten(cls, u_max: tuple[float, ...], leaves: tuple[Any, ...]) -> _SinePolicy:
+    def tree_unflatten(cls, u_max: tuple[float, ...], leaves: tuple[Any, ...]) -> _Policy:
         obj = object.__new__(cls)
         for name, leaf in zip(cls._fields, leaves):
             setattr(obj, name, leaf)
@@ -336,7 +391,7 @@ class _SinePolicy:
             flat, _ = ravel_pytree(self)
             return np.asarray(flat, dtype=np.float64)
 
-    def with_params(self, theta: object) -> _SinePolicy:
+    def with_params(self, theta: object) -> _Policy:
         """Return a new policy of the same structure and ``u_max`` with parameters ``theta`` [n_params]."""
         theta = as_vector("theta", theta, self.n_params)
         with float64():
@@ -350,7 +405,7 @@ class _SinePolicy:
         raise NotImplementedError
 
     def jax_apply(self, x: Array) -> Array:
-        """Pure ``u = u_max sin(v(x))`` for ``x`` [..., q] -> [..., m]."""
+        """Pure ``u = u_max sin(v(x))`` for ``x`` [..., q] -> [..., m] (the sine policies)."""
         return jnp.asarray(self.u_max) * jnp.sin(self.jax_v(x))
 
     def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
@@ -391,7 +446,7 @@ class _SinePolicy:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> _SinePolicy:
+    def from_dict(cls, data: dict[str, Any]) -> _Policy:
         """Rebuild a policy from :meth:`to_dict` output (checks the ``kind``)."""
         kind = str(np.asarray(data.get("kind", "")))
         if kind != cls.kind:
@@ -407,7 +462,7 @@ class _SinePolicy:
         return _io.save(path, type(self).__name__, arrays, {"kind": self.kind, "q": self.q, "m": self.m})
 
     @classmethod
-    def load(cls, path: str | Path) -> _SinePolicy:
+    def load(cls, path: str | Path) -> _Policy:
         """Load a policy written by :meth:`save` (``path`` with or without ``.npz``)."""
         data, meta = _io.read(path, cls.__name__)
         _io.require(_io.resolve(path), data, meta, (*cls._fields, "u_max"), ("kind",))
@@ -426,7 +481,7 @@ _moments = jax.jit(lambda policy, mean, cov: policy.jax_moments(mean, cov))
 
 
 @jax.tree_util.register_pytree_node_class
-class LinearPolicy(_SinePolicy):
+class LinearPolicy(_Policy):
     """Linear policy squashed by a sine: ``u = u_max * sin(K x_tr + b)`` (pilco-matlab ``conlin`` + ``gSin``).
 
     Parameters
@@ -484,7 +539,7 @@ class LinearPolicy(_SinePolicy):
 
 
 @jax.tree_util.register_pytree_node_class
-class QuadraticPolicy(_SinePolicy):
+class QuadraticPolicy(_Policy):
     """Quadratic policy squashed by a sine: ``u = u_max * sin(K x_tr + L z_tr + b)``.
 
     ``z_tr = [x_i x_j]_{i <= j}`` in row-major upper-triangle order (``numpy.triu_indices(q)``, see
@@ -543,10 +598,143 @@ class QuadraticPolicy(_SinePolicy):
         return cls(K, L, np.zeros(m), u_max)
 
 
+@jax.tree_util.register_pytree_node_class
+class SaturatedLinearPolicy(_Policy):
+    """Linear policy clipped at the input bound: ``u = clip(K x_tr + b, -u_max, u_max)``, one input.
+
+    The form of an LQ tracker with an input bound (:meth:`from_lq` is that tracker exactly). Its Gaussian
+    moments are exact (:func:`clip_moments`); their gradient is continuous but, unlike the sine's, falls to 0
+    where the bound is active with probability 1.
+
+    Parameters
+    ----------
+    K : array_like [1, q]
+        Gain on the augmented state ``x_tr``, in units of the input.
+    b : array_like [1]
+        Offset.
+    u_max : float or array_like [1]
+        Positive input bound (fixed, not learned).
+
+    Notes
+    -----
+    A pytree with leaves ``(K, b)``; flat parameter order (:attr:`params`): ``[K.ravel() (q), b (1)]``. The
+    moments of two clipped inputs need the bivariate normal distribution, so the class takes one input.
+    """
+
+    kind: ClassVar[str] = "saturated"
+    _fields: ClassVar[tuple[str, ...]] = ("K", "b")
+
+    def __init__(self, K: object, b: object, u_max: object) -> None:
+        super().__init__(K, b, u_max)
+        if self.m != 1:
+            raise ValueError(f"SaturatedLinearPolicy takes one input, K has m = {self.m} rows")
+
+    def jax_v(self, x: Array) -> Array:
+        return x @ jnp.asarray(self.K).T + self.b
+
+    def jax_apply(self, x: Array) -> Array:
+        """Pure ``u = clip(K x + b, -u_max, u_max)`` for ``x`` [..., q] -> [..., 1]."""
+        u_max = jnp.asarray(self.u_max)
+        return jnp.clip(self.jax_v(x), -u_max, u_max)
+
+    def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+        K = jnp.asarray(self.K)
+        cov_xv = cov @ K.T  # [q, 1]
+        M, S, Z = clip_moments(K[0] @ mean + self.b[0], K[0] @ cov_xv[:, 0], jnp.asarray(self.u_max)[0])
+        return M[None], S[None, None], cov_xv * Z
+
+    @classmethod
+    def from_lq(cls, tracker: Any) -> SaturatedLinearPolicy:
+        """The LQ tracker ``u = clip(-K x_tr, -u_max, u_max)`` itself: ``K_sat = -K``, ``b = 0``.
+
+        Parameters
+        ----------
+        tracker : object
+            Anything with ``K`` [1, q] and a positive ``u_max`` (``None`` is rejected: the policy needs a bound).
+        """
+        K = as_array("tracker.K", getattr(tracker, "K", None), (None, None))
+        if getattr(tracker, "u_max", None) is None:
+            raise ValueError("tracker.u_max is None: design the LQ tracker with u_max (e.g. plant.u_max) "
+                             "to map it to a SaturatedLinearPolicy")
+        return cls(-K, np.zeros(K.shape[0]), tracker.u_max)
+
+    @classmethod
+    def from_linear(cls, policy: LinearPolicy) -> SaturatedLinearPolicy:
+        """The clipped policy with the small-signal gain of a sine policy: ``K_sat = u_max K``, ``b_sat = u_max b``."""
+        if not isinstance(policy, LinearPolicy):
+            raise TypeError(f"policy must be a LinearPolicy, got {type(policy).__name__}")
+        u_max = np.asarray(policy.u_max, dtype=float)
+        return cls(u_max[:, None] * np.asarray(policy.K), u_max * np.asarray(policy.b), u_max)
+
+    @classmethod
+    def random(
+        cls, q: int, m: int, u_max: object, rng: np.random.Generator, scale: float = 0.1
+    ) -> SaturatedLinearPolicy:
+        """Random initialisation: ``K_ij ~ N(0, (scale u_max)^2)``, ``b = 0`` (``m`` must be 1)."""
+        return cls.from_linear(LinearPolicy.random(q, m, u_max, rng, scale))
+
+
+@jax.tree_util.register_pytree_node_class
+class SaturatedQuadraticPolicy(_Policy):
+    """Quadratic policy clipped at the input bound: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``, one input.
+
+    ``z_tr`` as in :class:`QuadraticPolicy`. The moments of ``v`` are exact (:func:`quadratic_v_moments`); the
+    clip is applied to the moment-matched Gaussian ``v`` (:func:`clip_moments`), as the sine is in
+    :class:`QuadraticPolicy`.
+
+    Parameters
+    ----------
+    K : array_like [1, q]
+    L : array_like [1, q(q+1)/2]
+    b : array_like [1]
+    u_max : float or array_like [1]
+
+    Notes
+    -----
+    A pytree with leaves ``(K, L, b)``; flat parameter order (:attr:`params`): ``[K.ravel(), L.ravel(), b]``.
+    """
+
+    kind: ClassVar[str] = "saturated-quadratic"
+    _fields: ClassVar[tuple[str, ...]] = ("K", "L", "b")
+
+    def __init__(self, K: object, L: object, b: object, u_max: object) -> None:
+        super().__init__(K, b, u_max)
+        if self.m != 1:
+            raise ValueError(f"SaturatedQuadraticPolicy takes one input, K has m = {self.m} rows")
+        self.L = read_only_copy(as_array("L", L, (self.m, n_pairs(self.q))))
+
+    def jax_v(self, x: Array) -> Array:
+        return x @ jnp.asarray(self.K).T + pairwise_products(x) @ jnp.asarray(self.L).T + self.b
+
+    def jax_apply(self, x: Array) -> Array:
+        """Pure ``u = clip(v(x), -u_max, u_max)`` for ``x`` [..., q] -> [..., 1]."""
+        u_max = jnp.asarray(self.u_max)
+        return jnp.clip(self.jax_v(x), -u_max, u_max)
+
+    def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+        mean_v, cov_v, cov_xv = quadratic_v_moments(jnp.asarray(self.K), jnp.asarray(self.L), jnp.asarray(self.b),
+                                                    mean, cov)
+        M, S, Z = clip_moments(mean_v[0], cov_v[0, 0], jnp.asarray(self.u_max)[0])
+        return M[None], S[None, None], cov_xv * Z
+
+    @classmethod
+    def from_linear(cls, policy: SaturatedLinearPolicy) -> SaturatedQuadraticPolicy:
+        """The clipped quadratic policy equal to a clipped linear one (``L = 0``), e.g. the LQ law."""
+        if not isinstance(policy, SaturatedLinearPolicy):
+            raise TypeError(f"policy must be a SaturatedLinearPolicy, got {type(policy).__name__}")
+        return cls(policy.K, np.zeros((1, n_pairs(policy.q))), policy.b, policy.u_max)
+
+
 _v_moments = jax.jit(lambda policy, mean, cov: quadratic_v_moments(
     jnp.asarray(policy.K), jnp.asarray(policy.L), jnp.asarray(policy.b), mean, cov))
 
-_KINDS: dict[str, type[_SinePolicy]] = {"linear": LinearPolicy, "quadratic": QuadraticPolicy}
+#: any policy of the package
+Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy
+POLICY_TYPES = (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy)
+
+_KINDS: dict[str, type[_Policy]] = {"linear": LinearPolicy, "quadratic": QuadraticPolicy,
+                                        "saturated": SaturatedLinearPolicy,
+                                        "saturated-quadratic": SaturatedQuadraticPolicy}
 
 
 def _check_scale(scale: object) -> float:
@@ -556,17 +744,17 @@ def _check_scale(scale: object) -> float:
     return value
 
 
-def policy_from_dict(data: dict[str, Any]) -> LinearPolicy | QuadraticPolicy:
-    """Rebuild a :class:`LinearPolicy` or :class:`QuadraticPolicy` from ``policy.to_dict()`` output."""
+def policy_from_dict(data: dict[str, Any]) -> Policy:
+    """Rebuild any of the policies from ``policy.to_dict()`` output (its ``kind`` says which)."""
     kind = str(np.asarray(data.get("kind", "")))
     if kind not in _KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; expected one of {sorted(_KINDS)}")
     return _KINDS[kind].from_dict(data)  # type: ignore[return-value]
 
 
-def load_policy(path: str | Path) -> LinearPolicy | QuadraticPolicy:
+def load_policy(path: str | Path) -> Policy:
     """Load a policy saved with ``policy.save(path)``, whichever kind it is."""
     _, meta = _io.read(path)
-    if meta["class"] not in ("LinearPolicy", "QuadraticPolicy"):
+    if meta["class"] not in {cls.__name__ for cls in _KINDS.values()}:
         raise ValueError(f"{path} holds a {meta['class']!r}, not a policy")
     return _KINDS[str(meta.get("kind"))].load(path)  # type: ignore[return-value]

@@ -45,10 +45,8 @@ from .costs import SaturatingCost, StageCost
 from .gaussian import conditional_cross_cov, joint, linear_predict, symmetrize
 from .gp import GPFactors, GPModel, pair_weights
 from .gp import moments as gp_moments
-from .policies import LinearPolicy, QuadraticPolicy
+from .policies import POLICY_TYPES, Policy
 from .reference import LinearReference
-
-Policy = LinearPolicy | QuadraticPolicy
 
 
 class Belief(NamedTuple):
@@ -72,8 +70,8 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
 
     Parameters
     ----------
-    policy : LinearPolicy or QuadraticPolicy
-        Concrete or traced (a pytree).
+    policy : Policy
+        Any of the policies of :mod:`gptrack_ctrl.policies`, concrete or traced (a pytree).
     belief : Belief
         ``p(x_tr_k)``.
     problem : Problem
@@ -144,8 +142,9 @@ def _problem(model: Any, reference: LinearReference, Hr: int) -> Problem:
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
            mean0: object, cov0: object, H: int) -> tuple[int, int, np.ndarray, np.ndarray, int]:
-    if not isinstance(policy, (LinearPolicy, QuadraticPolicy)):
-        raise TypeError(f"policy must be a LinearPolicy or QuadraticPolicy, got {type(policy).__name__}")
+    if not isinstance(policy, POLICY_TYPES):
+        raise TypeError(f"policy must be one of {[cls.__name__ for cls in POLICY_TYPES]}, got "
+                        f"{type(policy).__name__}")
     if not all(hasattr(cost, a) for a in ("jax_expected", "dim")):
         raise TypeError("cost must be a stage cost on the augmented state with an analytic expectation "
                         f"(SaturatingCost, TipTrackingCost, ...), got {type(cost).__name__}")
@@ -186,8 +185,8 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
 
     Parameters
     ----------
-    policy : LinearPolicy or QuadraticPolicy
-        On the augmented state of dimension ``q = n + p*Hr``.
+    policy : Policy
+        Any of the policies of :mod:`gptrack_ctrl.policies`, on the augmented state of dimension ``q = n + p*Hr``.
     model : DynamicsModel or GPModel
         GP dynamics model of ``x_{k+1} - x_k`` given ``(x_k, u_k)``.
     reference : LinearReference

@@ -21,13 +21,23 @@ from ._checks import as_rng, as_vector, is_sample_period, positive_int
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
-from .lq import design_lq_tracker
+from .lq import LQTracker, design_lq_tracker
 from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
-from .policies import LinearPolicy, QuadraticPolicy, policy_from_dict
+from .policies import (
+    LinearPolicy,
+    Policy,
+    QuadraticPolicy,
+    SaturatedLinearPolicy,
+    SaturatedQuadraticPolicy,
+    policy_from_dict,
+)
 from .propagate import long_term_cost
 from .reference import LinearReference, augmented_state
 from .simulate import Trajectory, default_cost, simulate
+
+#: the learner's policy structures: the paper's two sine-squashed ones and their clipped forms
+POLICIES = ("linear", "quadratic", "saturated", "saturated-quadratic")
 
 #: per plant: the paper's prediction horizon (s) and policy, the states the GP sees (a cart's dynamics do
 #: not depend on where on the track it is, so its position is left out) and the spread of the start state
@@ -40,12 +50,12 @@ PAPER_SETTINGS: dict[type, dict[str, Any]] = {
 
 
 class LearnedTracker:
-    """A learned sin-squashed policy on the augmented state, used like :class:`~gptrack_ctrl.lq.LQTracker`.
+    """A learned policy on the augmented state, used like :class:`~gptrack_ctrl.lq.LQTracker`.
 
     Parameters
     ----------
-    policy : LinearPolicy or QuadraticPolicy
-        Policy on ``x_tr = [x; r_k; ...; r_{k+Hr-1}]``.
+    policy : Policy
+        Any of the policies of :mod:`gptrack_ctrl.policies`, on ``x_tr = [x; r_k; ...; r_{k+Hr-1}]``.
     n, p, Hr : int
         State, reference and preview dimensions (``policy.q == n + p*Hr``).
     dt : float
@@ -53,7 +63,7 @@ class LearnedTracker:
         plant with another one.
     """
 
-    def __init__(self, policy: LinearPolicy | QuadraticPolicy, *, n: int, p: int, Hr: int, dt: float) -> None:
+    def __init__(self, policy: Policy, *, n: int, p: int, Hr: int, dt: float) -> None:
         self.n, self.p, self.Hr = positive_int("n", n), positive_int("p", p), positive_int("Hr", Hr)
         if policy.q != n + p * Hr:
             raise ValueError(f"policy acts on q = {policy.q} variables, expected n + p*Hr = {n + p * Hr}")
@@ -158,8 +168,11 @@ class SelfTuningRegulator:
         The reference class to track (its filter; its own initial law is what ``train_start="rest"`` uses).
     Hr : int
         Preview samples.
-    policy : {"linear", "quadratic"}, optional
-        Policy structure; the paper's choice for the plant by default.
+    policy : {"linear", "quadratic", "saturated", "saturated-quadratic"}, optional
+        Policy structure; the paper's choice for the plant by default. ``"linear"``/``"quadratic"``: the
+        paper's sine-squashed policies. ``"saturated"``: ``u = clip(K x_tr + b, -u_max, u_max)``
+        (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the form of the LQ tracker;
+        ``"saturated-quadratic"``: the clipped quadratic policy. The clipped ones take one input.
     horizon : float, optional
         Prediction horizon in seconds (``round(horizon / dt)`` steps); the paper's by default.
     cost : {"tip", "quadratic-form"} or cost object, optional
@@ -255,8 +268,10 @@ class SelfTuningRegulator:
             raise ValueError(f"reference.S maps to {reference.n} states, the plant has n = {plant.n}")
         paper = PAPER_SETTINGS.get(type(plant), {"horizon": 3.0, "policy": "linear"})
         policy = paper["policy"] if policy is None else policy
-        if policy not in ("linear", "quadratic"):
-            raise ValueError(f"policy must be 'linear' or 'quadratic', got {policy!r}")
+        if policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+        if policy.startswith("saturated") and plant.m != 1:
+            raise ValueError(f"the {policy} policy takes one input, the plant has m = {plant.m}")
         if warm_start not in (None, "lq"):
             raise ValueError(f"warm_start must be None or 'lq', got {warm_start!r}")
         horizon = paper["horizon"] if horizon is None else horizon
@@ -322,7 +337,7 @@ class SelfTuningRegulator:
         self.history: list[IterationRecord] = []
         self.rollouts: list[Trajectory] = []
         self.model: DynamicsModel | None = None
-        self._policy: LinearPolicy | QuadraticPolicy | None = None
+        self._policy: Policy | None = None
 
     # ------------------------------------------------------------------ beliefs and policies
     def initial_belief(self) -> tuple[np.ndarray, np.ndarray]:
@@ -341,16 +356,32 @@ class SelfTuningRegulator:
             covs.append(cov)
         return (means[0], covs[0]) if len(means) == 1 else (np.stack(means), np.stack(covs))
 
-    def _initial_policy(self, rng: np.random.Generator) -> LinearPolicy | QuadraticPolicy:
+    def _initial_policy(self, rng: np.random.Generator) -> Policy:
         u_max = np.full(self.plant.m, self.plant.u_max)
         if self.warm_start == "lq":
             c = self.plant.tracking_output
             lq = design_lq_tracker(self.plant.linearize(), self.Hr, Q=np.outer(c, c), R=1e-2 * np.eye(self.plant.m),
                                    reference=self.reference, horizon=self.H, u_max=u_max)
-            linear = LinearPolicy.from_lq(lq)
-        else:
-            linear = LinearPolicy.random(self.q, self.plant.m, u_max, rng, 0.1)
-        return linear if self.policy_kind == "linear" else QuadraticPolicy.from_linear(linear)
+            return self._from_lq(lq)
+        return self._from_linear(LinearPolicy.random(self.q, self.plant.m, u_max, rng, 0.1))
+
+    def _from_linear(self, linear: LinearPolicy) -> Policy:
+        """A sine policy as the learner's policy kind (same small-signal gain)."""
+        if self.policy_kind == "quadratic":
+            return QuadraticPolicy.from_linear(linear)
+        if self.policy_kind.startswith("saturated"):
+            return self._clipped(SaturatedLinearPolicy.from_linear(linear))
+        return linear
+
+    def _clipped(self, policy: SaturatedLinearPolicy) -> Policy:
+        """A clipped linear policy as the learner's clipped kind."""
+        return SaturatedQuadraticPolicy.from_linear(policy) if self.policy_kind == "saturated-quadratic" else policy
+
+    def _from_lq(self, lq: LQTracker) -> Policy:
+        """An LQ tracker as the learner's policy kind: itself for the clipped kinds, its small-signal image else."""
+        if self.policy_kind.startswith("saturated"):
+            return self._clipped(SaturatedLinearPolicy.from_lq(lq))
+        return self._from_linear(LinearPolicy.from_lq(lq))
 
     @property
     def controller(self) -> LearnedTracker:
@@ -446,7 +477,7 @@ class SelfTuningRegulator:
             self._policy, predicted = result.policy, result.value / self.H
         return predicted, t_gp, result, fallback
 
-    def model_lq_policies(self) -> list[LinearPolicy | QuadraticPolicy]:
+    def model_lq_policies(self) -> list[Policy]:
         """Small-signal LQ trackers designed on the GP model's own linearisation, one per ``model_lq_R``.
 
         The LQ problem is the tracking problem of the cost, ``Q = c^T c`` on the tracking error, on
@@ -464,8 +495,7 @@ class SelfTuningRegulator:
                                        reference=self.reference, horizon=self.H, u_max=self.plant.u_max)
             except (ValueError, np.linalg.LinAlgError):
                 continue
-            linear = LinearPolicy.from_lq(lq)
-            out.append(linear if self.policy_kind == "linear" else QuadraticPolicy.from_linear(linear))
+            out.append(self._from_lq(lq))
         return out
 
     def perturbations(self, n_params: int, rng: np.random.Generator) -> np.ndarray | None:

@@ -1,4 +1,4 @@
-"""Tests of the sine-squashed linear and quadratic policies and their Gaussian moments."""
+"""Tests of the sine-squashed linear and quadratic policies, the clipped linear policy, and their Gaussian moments."""
 
 from __future__ import annotations
 
@@ -14,6 +14,9 @@ from jax.test_util import check_grads
 from gptrack_ctrl.policies import (
     LinearPolicy,
     QuadraticPolicy,
+    SaturatedLinearPolicy,
+    SaturatedQuadraticPolicy,
+    clip_moments,
     linear_moments,
     load_policy,
     n_pairs,
@@ -319,18 +322,101 @@ def test_quadratic_from_linear_matches_linear() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------
+# Clipped linear policy
+# ---------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("regime", [("inside the bound", 0.2, 0.3), ("on both bounds", 1.0, 3.0),
+                                    ("mostly clipped", 2.5, 1.0)], ids=lambda r: r[0])
+def test_clipped_linear_moments_match_monte_carlo(regime: tuple) -> None:
+    _, K_scale, cov_scale = regime
+    rng = np.random.default_rng(21)
+    policy = SaturatedLinearPolicy(K_scale * rng.standard_normal((1, 4)), [0.4], 2.0)
+    mean, cov = random_gaussian(rng, 4, 0.6, cov_scale)
+    M, S, C = policy.moments(mean, cov)
+    x = rng.multivariate_normal(mean, cov, N_MC)
+    assert_mc(mc_stats(x, policy(x)), M, S, C)
+
+
+def test_clipped_quadratic_moments_exact_under_moment_matched_v() -> None:
+    """(M, S, C) are exact for u = clip(v) with (x, v) jointly Gaussian with the exact v moments."""
+    rng = np.random.default_rng(23)
+    q = 4
+    policy = SaturatedQuadraticPolicy(rng.standard_normal((1, q)), 0.5 * rng.standard_normal((1, n_pairs(q))),
+                                      [0.2], 1.5)
+    mean, cov = random_gaussian(rng, q, 0.5, 1.0)
+    quadratic = QuadraticPolicy(policy.K, policy.L, policy.b, policy.u_max)
+    mean_v, cov_v, cov_xv = quadratic.v_moments(mean, cov)
+    xv = rng.multivariate_normal(np.concatenate([mean, mean_v]), np.block([[cov, cov_xv], [cov_xv.T, cov_v]]),
+                                 size=N_MC)
+    M, S, C = policy.moments(mean, cov)
+    assert 0.05 < float(np.mean(np.abs(xv[:, q]) > 1.5)) < 0.95  # the bound is active on part of the belief
+    assert_mc(mc_stats(xv[:, :q], np.clip(xv[:, q:], -1.5, 1.5)), M, S, C)
+    linear = SaturatedLinearPolicy(policy.K, policy.b, policy.u_max)
+    for a, b in zip(SaturatedQuadraticPolicy.from_linear(linear).moments(mean, cov), linear.moments(mean, cov),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_clip_moments_reduce_to_the_clip_of_a_point() -> None:
+    with jax.enable_x64(True):
+        for mu in (-3.0, -0.5, 0.0, 1.2, 4.0):
+            M, S, Z = clip_moments(jnp.asarray(mu), jnp.asarray(0.0), jnp.asarray(2.0))
+            assert float(M) == pytest.approx(np.clip(mu, -2.0, 2.0), abs=1e-12)
+            assert float(S) == pytest.approx(0.0, abs=1e-12) and float(Z) == float(abs(mu) < 2.0)
+        # far inside the bound the clip is the identity: E[u] = mu, var(u) = var(v), Z = 1
+        M, S, Z = clip_moments(jnp.asarray(0.1), jnp.asarray(1e-4), jnp.asarray(10.0))
+        np.testing.assert_allclose([float(M), float(S), float(Z)], [0.1, 1e-4, 1.0], rtol=1e-12)
+
+
+def test_clipped_policy_from_lq_is_the_lq_tracker() -> None:
+    from gptrack_ctrl.lq import design_lq_tracker
+    from gptrack_ctrl.plants import CartPole
+    from gptrack_ctrl.reference import LinearReference, cart_position_map
+
+    plant = CartPole()
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), 2, Q=np.outer(c, c), R=2e-3, horizon=20, u_max=plant.u_max,
+                           reference=LinearReference.first_order(0.98, 0.6, cart_position_map(4)))
+    policy = SaturatedLinearPolicy.from_lq(lq)
+    x = np.random.default_rng(22).standard_normal((50, 6))
+    u = policy(x)
+    assert 0 < np.mean(np.abs(u) == plant.u_max) < 1  # both sides of the bound are exercised
+    np.testing.assert_allclose(u, np.stack([lq.action(xi) for xi in x]), rtol=1e-14, atol=1e-12)
+    sine = LinearPolicy.from_lq(lq)
+    np.testing.assert_allclose(SaturatedLinearPolicy.from_linear(sine).K, policy.K, rtol=1e-14)
+    with pytest.raises(ValueError, match="u_max"):
+        SaturatedLinearPolicy.from_lq(SimpleNamespace(K=lq.K, u_max=None))
+
+
+def test_clipped_policy_takes_one_input() -> None:
+    with pytest.raises(ValueError, match="one input"):
+        SaturatedLinearPolicy(np.ones((2, 3)), [0.0, 0.0], 1.0)
+    with pytest.raises(ValueError, match="one input"):
+        SaturatedLinearPolicy.random(3, 2, 1.0, np.random.default_rng(0))
+    with pytest.raises(TypeError, match="LinearPolicy"):
+        SaturatedLinearPolicy.from_linear(QuadraticPolicy.random(3, 1, 1.0, np.random.default_rng(0)))
+    with pytest.raises(ValueError, match="one input"):
+        SaturatedQuadraticPolicy(np.ones((2, 2)), np.ones((2, 3)), [0.0, 0.0], 1.0)
+    with pytest.raises(TypeError, match="SaturatedLinearPolicy"):
+        SaturatedQuadraticPolicy.from_linear(LinearPolicy.random(3, 1, 1.0, np.random.default_rng(0)))
+
+
+# ---------------------------------------------------------------------------------------------------------
 # Parameters, JAX entry points, gradients
 # ---------------------------------------------------------------------------------------------------------
 
 
 def make_policies(rng: np.random.Generator) -> list:
     return [LinearPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.7),
-            QuadraticPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.4)]
+            QuadraticPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.4),
+            SaturatedLinearPolicy(rng.standard_normal((1, 4)), [0.3], 1.5),
+            SaturatedQuadraticPolicy(rng.standard_normal((1, 4)), 0.3 * rng.standard_normal((1, 10)), [0.3], 1.5)]
 
 
 def test_params_round_trip_and_order() -> None:
     rng = np.random.default_rng(11)
-    lin, quad = make_policies(rng)
+    lin, quad, _, _ = make_policies(rng)
     assert lin.n_params == 2 * 4 + 2 and quad.n_params == 2 * 4 + 2 * 10 + 2
     np.testing.assert_array_equal(lin.params, np.concatenate([lin.K.ravel(), lin.b]))
     np.testing.assert_array_equal(quad.params, np.concatenate([quad.K.ravel(), quad.L.ravel(), quad.b]))
@@ -357,7 +443,7 @@ def test_params_are_read_only_copies() -> None:
         policy.K[0, 0] = 2.0
 
 
-@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
 def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int) -> None:
     rng = np.random.default_rng(12)
     policy = make_policies(rng)[kind]
@@ -376,7 +462,7 @@ def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int)
     assert isinstance(policy(x), np.ndarray) and policy(x).dtype == np.float64
 
 
-@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
 def test_jax_moments_inside_scan(kind: int) -> None:
     rng = np.random.default_rng(13)
     policy = make_policies(rng)[kind]
@@ -395,7 +481,7 @@ def test_jax_moments_inside_scan(kind: int) -> None:
         np.testing.assert_allclose(Cs[i], C, rtol=1e-12)
 
 
-@pytest.mark.parametrize("kind", [0, 1], ids=["linear", "quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
 def test_gradients_match_finite_differences(kind: int) -> None:
     """Reverse-mode gradients in the policy's leaves, the mean and the covariance against central differences."""
     rng = np.random.default_rng(14)

@@ -6,7 +6,7 @@ import pytest
 from gptrack_ctrl.costs import SaturatingCost, tracking_cost
 from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.gp import GPModel
-from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
+from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy
 from gptrack_ctrl.propagate import long_term_cost, one_step, predict_trajectory
 from gptrack_ctrl.reference import LinearReference
 
@@ -30,8 +30,13 @@ def problem():
 
 
 def make_policy(kind, rng):
-    """A linear policy on the 4-dim augmented state, or a quadratic one with the same K and random L."""
+    """A linear policy on the 4-dim augmented state, a quadratic one with the same K and random L, or the
+    clipped linear one with the same small-signal gain (whose bound the belief reaches)."""
     lin = LinearPolicy(np.array([[0.8, -0.5, 0.6, 0.3]]), [0.1], [2.0])
+    if kind == "saturated":
+        return SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5)
+    if kind == "saturated-quadratic":
+        return SaturatedQuadraticPolicy(2.0 * lin.K, 0.4 * rng.standard_normal((1, 10)), [0.2], 0.5)
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
 
 
@@ -52,7 +57,7 @@ def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None):
     return np.column_stack([x + delta, xr_next])
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic"])
 def test_one_step_against_monte_carlo(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(1)
@@ -120,7 +125,7 @@ def test_predict_trajectory_consistent_with_long_term_cost(problem):
     assert long_term_cost(policy, gp, ref, cost, mean, cov, 6) == pytest.approx(costs.sum(), rel=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic"])
 def test_gradient_against_central_differences(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(2)

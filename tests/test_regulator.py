@@ -1,10 +1,12 @@
 """The self-tuning regulator: learning on the true cart-pole, reproducibility, persistence, history."""
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
-from gptrack_ctrl.plants import CartPole
+from gptrack_ctrl.plants import CartPole, Plant
+from gptrack_ctrl.policies import SaturatedLinearPolicy
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.regulator import LearnedTracker, SelfTuningRegulator, load
 from gptrack_ctrl.simulate import ZeroController, evaluate, simulate
@@ -164,6 +166,35 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     np.testing.assert_allclose(policy.K * plant.u_max, -expected.K)
     with pytest.raises(ValueError, match="model_lq_R"):
         SelfTuningRegulator(plant, ref, 1, model_lq_R=[-1.0])
+
+
+def test_saturated_policy_holds_the_model_lq_law_itself_and_learns_to_track(problem, fitted, tmp_path):
+    plant, ref = problem
+    stc = SelfTuningRegulator(plant, ref, 2, policy="saturated", model_lq_R=[1e-2], progress=False)
+    stc.model = fitted.model
+    (start,) = stc.model_lq_policies()
+    c = plant.tracking_output
+    model_lq = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 2, Q=np.outer(c, c), R=1e-2, reference=ref,
+                                 horizon=stc.H, u_max=plant.u_max)
+    assert isinstance(start, SaturatedLinearPolicy)
+    np.testing.assert_allclose(start.K, -model_lq.K)               # the clipped LQ law, not its sine image
+    stc.model = None
+    stc.fit(iterations=4, rng=np.random.default_rng(0))
+    lq = design_lq_tracker(plant.linearize(), 2, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    table = evaluate({"learned": stc.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
+    assert table.falls.sum() == 0 and table["learned"] < 1.15 * table["LQ"], table.to_markdown()
+    path = stc.controller.save(tmp_path / "saturated")
+    x = np.random.default_rng(8).standard_normal((20, stc.q))
+    loaded = LearnedTracker.load(path)
+    assert isinstance(loaded.policy, SaturatedLinearPolicy)
+    np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]),
+                                  np.stack([stc.controller.action(xi) for xi in x]))
+    two_inputs = Plant.from_ode(lambda x, u: ca.vertcat(x[1], u[0] + u[1]), n=2, m=2, dt=0.1, u_max=1.0,
+                                tracking_output=[1.0, 0.0], name="TwoInputs")
+    with pytest.raises(ValueError, match="one input"):
+        SelfTuningRegulator(two_inputs, LinearReference.first_order(0.9, 0.5, cart_position_map(2)), 1,
+                            policy="saturated")
 
 
 @pytest.mark.slow
