@@ -40,17 +40,29 @@ VARIANTS: dict[str, dict] = {
                                      "train_start": "rest"},
     "robust gain ±20 %, from rest, final search": {"robust_pairs": 2, "robust_mode": "gain", "robust_std": 0.2,
                                                    "train_start": "rest", "final_search": True},
+    # the clipped policies (a "policy" entry is the task's policy, not a learner option), then one change each
+    "clipped policy": {"policy": "saturated"},
+    "clipped quadratic policy": {"policy": "saturated-quadratic"},
+    "clipped, horizon 6 s": {"policy": "saturated", "horizon": 6.0},
+    "clipped, model-LQ starts": {"policy": "saturated", "model_lq_R": [1e-3, 3e-3, 1e-2]},
 }
 
 
-def sweep_arguments(Hr: list[int], seeds: list[int]) -> argparse.Namespace:
-    """The Figure 7 sweep's defaults for everything but Hr, seeds and the learner's options (linear policy).
+def sweep_arguments(Hr: list[int], seeds: list[int], policy: str = "linear") -> argparse.Namespace:
+    """The Figure 7 sweep's defaults for everything but Hr, seeds, the policy and the learner's options.
 
     Hr 7 is added when missing: the evaluation references are drawn for the largest Hr, so every variant sees
     the same ones as the Figure 7 records.
     """
-    return argparse.Namespace(Hr=[*Hr, 7] if max(Hr) < 7 else list(Hr), seeds=list(seeds), policies=["linear"],
+    return argparse.Namespace(Hr=[*Hr, 7] if max(Hr) < 7 else list(Hr), seeds=list(seeds), policies=[policy],
                               iterations=8, n_eval=20, seconds=30.0, eval_seed=12345, nmpc=False)
+
+
+def variant_tasks(name: str, Hr: list[int], seeds: list[int]) -> list[dict]:
+    """The Figure 7 tasks of one variant: its ``policy`` (linear by default) and its other learner options."""
+    options = dict(VARIANTS[name])
+    policy = options.pop("policy", "linear")
+    return build_tasks(sweep_arguments(Hr, seeds, policy), options)
 
 
 def main() -> None:
@@ -68,8 +80,7 @@ def main() -> None:
     jsonl = out / "records.jsonl"
     done = {_key(r["task"]): r for path in (Path(args.figure7) / "records.jsonl", jsonl)
             for r in load_records(path) if "task" in r}
-    sweep_args = sweep_arguments(args.Hr, args.seeds)
-    per_variant = {name: build_tasks(sweep_args, VARIANTS[name]) for name in args.variants}
+    per_variant = {name: variant_tasks(name, args.Hr, args.seeds) for name in args.variants}
     for name in per_variant:  # only the asked-for Hr (the padding Hr 7 is there for common references)
         per_variant[name] = [t for t in per_variant[name] if t["kwargs"]["Hr"] in args.Hr]
     todo = list({_key(t): t for tasks in per_variant.values() for t in tasks if _key(t) not in done}.values())

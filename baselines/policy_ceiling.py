@@ -5,8 +5,10 @@ augmented state. For each preview horizon ``Hr`` this script searches that class
 evaluation's own objective*: the average saturating tip cost of ``--n-train`` rollouts of ``--train-seconds``
 from rest, with the evaluation's initial-state spread and noise held fixed (common random numbers). The
 rollouts are one CasADi graph of the plant's own discrete map, so the gradient is exact; L-BFGS-B starts from
-the best-R LQ tracker (``LinearPolicy.from_lq``). In the graph a dropped link is absorbing at cost 1 (the
-evaluation scores a fall near 1 per step), so the objective equals the evaluation's on rollouts without falls.
+the best-R LQ tracker (``LinearPolicy.from_lq``; with ``--policies saturated``, the clipped linear class
+``u = clip(K x_tr + b, -u_max, u_max)``, which holds that tracker itself). In the graph a dropped link is
+absorbing at cost 1 (the evaluation scores a fall near 1 per step), so the objective equals the evaluation's on
+rollouts without falls.
 
 The policy found is then scored by :func:`gptrack_ctrl.simulate.evaluate` on the Figure 7 evaluation
 references, beside the LQ tracker it started from. It is a local search from LQ, not a bound: a fall is a jump
@@ -47,7 +49,14 @@ from scipy.optimize import minimize
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.lq import tune_lq_tracker
 from gptrack_ctrl.plants.base import Plant
-from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, n_pairs, pairwise_indices
+from gptrack_ctrl.policies import (
+    LinearPolicy,
+    Policy,
+    QuadraticPolicy,
+    SaturatedLinearPolicy,
+    n_pairs,
+    pairwise_indices,
+)
 from gptrack_ctrl.reference import LinearReference
 from gptrack_ctrl.regulator import LearnedTracker
 from gptrack_ctrl.simulate import TipCost, evaluate
@@ -92,13 +101,14 @@ def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: 
 
 
 def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
-    """Pre-sine signal ``v`` of a one-input policy, symbolic in its flat parameters.
+    """Pre-squash signal ``v`` of a one-input policy, symbolic in its flat parameters.
 
     Parameters
     ----------
-    kind : {"linear", "quadratic"}
+    kind : {"linear", "quadratic", "saturated"}
     theta : casadi.MX
-        Flat parameters in the policies' own order (:attr:`LinearPolicy.params`, :attr:`QuadraticPolicy.params`).
+        Flat parameters in the policies' own order (:attr:`LinearPolicy.params`, :attr:`QuadraticPolicy.params`,
+        :attr:`SaturatedLinearPolicy.params`).
     x_tr : casadi.MX [q]
         Augmented state the policy sees.
     q : int
@@ -128,7 +138,8 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
         A one-input plant; its own discrete map ``plant.F`` and process noise ``plant.noise_std``.
     cost : TipCost
         The evaluation's stage cost on ``[x; r_k]``.
-    kind : {"linear", "quadratic"}
+    kind : {"linear", "quadratic", "saturated"}
+        The sine policies ``u = u_max sin(v)``, or the clipped linear one ``u = clip(v, -u_max, u_max)``.
     Hr : int
     rollouts : list of dict
         From :func:`draw_rollouts`; the policy sees ``x + noise_std v`` and the preview, the plant adds
@@ -155,7 +166,8 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
     u_max = float(np.asarray(plant.u_max).ravel()[0])
     x, prev, v, w, theta = (ca.MX.sym(s, d) for s, d in (("x", n), ("prev", p * Hr), ("v", n), ("w", n),
                                                           ("theta", n_theta)))
-    u = u_max * ca.sin(policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q))
+    pre = policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q)
+    u = ca.fmin(ca.fmax(pre, -u_max), u_max) if kind == "saturated" else u_max * ca.sin(pre)
     angles = list(cost.angles)
     t = ca.vertcat(*[f(x[i]) for i in angles for f in (ca.sin, ca.cos)])
     e = ca.mtimes(ca.DM(cost.G_x), ca.vertcat(x, prev[:p])) + ca.mtimes(ca.DM(cost.G_t), t) + ca.DM(cost.g)
@@ -184,10 +196,12 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
     return ca.Function("J", [th], [J, ca.gradient(J, th)]), n_theta
 
 
-def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float) -> LinearPolicy | QuadraticPolicy:
+def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float) -> Policy:
     """The package's policy object with flat parameters ``theta``."""
     if kind == "linear":
         return LinearPolicy(theta[None, :q], theta[q:], u_max)
+    if kind == "saturated":
+        return SaturatedLinearPolicy(theta[None, :q], theta[q:], u_max)
     return QuadraticPolicy(theta[None, :q], theta[None, q:q + n_pairs(q)], theta[q + n_pairs(q):], u_max)
 
 
@@ -202,7 +216,8 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
                                 pad_Hr=args.Hr_max)
     start = LinearPolicy.from_lq(lq)
     q, u_max = start.q, float(np.asarray(plant.u_max).ravel()[0])
-    theta0 = start.params if kind == "linear" else QuadraticPolicy.from_linear(start).params
+    theta0 = {"linear": start.params, "quadratic": QuadraticPolicy.from_linear(start).params,
+              "saturated": SaturatedLinearPolicy.from_lq(lq).params}[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
     cost = TipCost(plant, reference.S)
@@ -291,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the searches asked for (skipping finished ones) and write the table of every run like them."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
-    ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic"])
+    ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic", "saturated"],
+                    help="policy classes searched (linear; saturated: clipped at u_max, starts at the LQ law itself)")
     ap.add_argument("--n-train", type=int, default=20, help="training rollouts (20: the LQ tuning references)")
     ap.add_argument("--train-seconds", type=float, default=30.0, help="length of each training rollout (30 s)")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")

@@ -39,12 +39,13 @@ from .simulate import Trajectory, default_cost, simulate
 #: the learner's policy structures: the paper's two sine-squashed ones and their clipped forms
 POLICIES = ("linear", "quadratic", "saturated", "saturated-quadratic")
 
-#: per plant: the paper's prediction horizon (s) and policy, the states the GP sees (a cart's dynamics do
-#: not depend on where on the track it is, so its position is left out) and the spread of the start state
-#: about upright (on the double cart-pole 0.1 on every state starts the belief where even the LQ tracker
-#: drops the links, and the expected cost of every policy saturates)
+#: per plant: the paper's prediction horizon (s), the policy (on the cart-pole the clipped form of the paper's
+#: linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not), the
+#: states the GP sees (a cart's dynamics do not depend on where on the track it is, so its position is left
+#: out) and the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
+#: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "linear", "state_inputs": (1, 2, 3), "x0_std": 0.1},
+    CartPole: {"horizon": 3.0, "policy": "saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -147,9 +148,14 @@ class SelfTuningRegulator:
     Constructed with only ``(plant, reference, Hr)`` and fitted with only ``rng`` it follows the paper's
     protocol for that plant: 6 s of uniform random inputs in ``±u_max``, then per iteration a GP fit, a policy
     search on the expected cost over ``horizon`` seconds, and a 3 s rollout on the true plant; 8 iterations give
-    the paper's 30 s budget on the cart-pole (3 s horizon, linear policy; the double cart-pole: 5 s, quadratic).
+    the paper's 30 s budget on the cart-pole (3 s horizon; the double cart-pole: 5 s, quadratic policy).
 
-    Three choices make the learning reliable, each measured on the cart-pole (see the README):
+    Four choices make the learning reliable, each measured on the cart-pole (see the README):
+
+    - on the cart-pole the policy is the paper's linear one clipped at ``±u_max``
+      (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the form of the LQ tracker, in place of its
+      sine squashing: ``u_max sin(v)`` gives less input than ``v`` wherever ``v`` is not small, and the sine
+      image of the best LQ gain drops the pole on about half of the references that the clipped LQ law holds;
 
     - the random inputs come as ``initial_episodes`` short episodes, each from near upright, so the first model
       knows the regime it must control (one 6 s run of random inputs spins the pole and leaves the cart tens of

@@ -3,6 +3,7 @@ after minutes of sweep."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -31,6 +32,9 @@ def test_ablation_builds_one_learned_task_per_variant_hr_and_seed(scripts):
     assert {(t["kwargs"]["Hr"], t["kwargs"]["seed"]) for t in learned} == {(Hr, s) for Hr in (2, 4, 7) for s in (0, 1)}
     assert all(t["kwargs"]["options"] == options and t["kwargs"]["policy"] == "linear" for t in learned)
     assert {t["fn"] for t in tasks} == {"learned_task", "lq_task"}
+    clipped = [t for t in ablation.variant_tasks("clipped, horizon 6 s", [4], [0]) if t["fn"] == "learned_task"]
+    assert {(t["kwargs"]["policy"], json.dumps(t["kwargs"]["options"])) for t in clipped} == {
+        ("saturated", '{"horizon": 6.0}')}  # the variant's policy is the task's, not a learner option
 
 
 def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(tmp_path):
@@ -61,12 +65,12 @@ def ceiling():
         sys.path.remove(str(BASELINES))
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated"])
 def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exact(ceiling, kind):
     """The CasADi rollouts replay evaluate()'s references, starts and noise: same cost, exact gradient."""
     from gptrack_ctrl.cli import paper_problem
     from gptrack_ctrl.lq import design_lq_tracker
-    from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
+    from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy
     from gptrack_ctrl.regulator import LearnedTracker
     from gptrack_ctrl.simulate import TipCost, evaluate
 
@@ -76,6 +80,8 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     lq = design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=3e-3, reference=reference, horizon=20,
                            u_max=plant.u_max)
     theta = LinearPolicy.from_lq(lq).params
+    if kind == "saturated":
+        theta = SaturatedLinearPolicy.from_lq(lq).params
     if kind == "quadratic":
         theta = QuadraticPolicy.from_linear(LinearPolicy.from_lq(lq)).params
         theta = theta + 0.02 * np.random.default_rng(0).standard_normal(theta.size)

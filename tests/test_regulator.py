@@ -156,7 +156,7 @@ def test_training_law_and_start_belief(problem, fitted):
 
 def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     plant, ref = problem
-    stc = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
+    stc = SelfTuningRegulator(plant, ref, 1, policy="linear", model_lq_R=[1e-2], progress=False)
     assert stc.model_lq_policies() == []                          # no model yet
     stc.model = fitted.model
     (policy,) = stc.model_lq_policies()
@@ -168,28 +168,32 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
         SelfTuningRegulator(plant, ref, 1, model_lq_R=[-1.0])
 
 
-def test_saturated_policy_holds_the_model_lq_law_itself_and_learns_to_track(problem, fitted, tmp_path):
+def test_default_cartpole_policy_is_the_clipped_law_that_holds_the_model_lq_tracker(problem, fitted, tmp_path):
     plant, ref = problem
-    stc = SelfTuningRegulator(plant, ref, 2, policy="saturated", model_lq_R=[1e-2], progress=False)
+    assert isinstance(fitted.controller.policy, SaturatedLinearPolicy)
+    stc = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
     stc.model = fitted.model
     (start,) = stc.model_lq_policies()
     c = plant.tracking_output
-    model_lq = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 2, Q=np.outer(c, c), R=1e-2, reference=ref,
+    model_lq = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=1e-2, reference=ref,
                                  horizon=stc.H, u_max=plant.u_max)
     assert isinstance(start, SaturatedLinearPolicy)
     np.testing.assert_allclose(start.K, -model_lq.K)               # the clipped LQ law, not its sine image
-    stc.model = None
-    stc.fit(iterations=4, rng=np.random.default_rng(0))
-    lq = design_lq_tracker(plant.linearize(), 2, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+    lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
                            u_max=plant.u_max)
-    table = evaluate({"learned": stc.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
-    assert table.falls.sum() == 0 and table["learned"] < 1.15 * table["LQ"], table.to_markdown()
-    path = stc.controller.save(tmp_path / "saturated")
-    x = np.random.default_rng(8).standard_normal((20, stc.q))
+    table = evaluate({"learned": fitted.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
+    assert table.falls.sum() == 0 and table["learned"] < 1.1 * table["LQ"], table.to_markdown()
+    path = fitted.controller.save(tmp_path / "saturated")
+    x = np.random.default_rng(8).standard_normal((20, fitted.q))
     loaded = LearnedTracker.load(path)
     assert isinstance(loaded.policy, SaturatedLinearPolicy)
     np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]),
-                                  np.stack([stc.controller.action(xi) for xi in x]))
+                                  np.stack([fitted.controller.action(xi) for xi in x]))
+    quadratic = SelfTuningRegulator(plant, ref, 1, policy="saturated-quadratic", model_lq_R=[1e-2], progress=False)
+    quadratic.model = fitted.model
+    (start,) = quadratic.model_lq_policies()
+    np.testing.assert_allclose(start.K, -model_lq.K)
+    np.testing.assert_array_equal(start.L, 0.0)
     two_inputs = Plant.from_ode(lambda x, u: ca.vertcat(x[1], u[0] + u[1]), n=2, m=2, dt=0.1, u_max=1.0,
                                 tracking_output=[1.0, 0.0], name="TwoInputs")
     with pytest.raises(ValueError, match="one input"):
