@@ -12,7 +12,7 @@ Each (Hr, policy, seed) fit and each (Hr, LQ law) tuning is one independent task
 task is appended to ``OUT/records.jsonl``; ``--resume`` skips the tasks already there. The summary is
 ``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (printed) and ``OUT/figure7.png``.
 
-    python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 2 policies x 5 seeds = 70 fits
+    python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 4 policies x 5 seeds
     python baselines/figure7.py --jobs 2 --resume          # continue an interrupted sweep
     python baselines/figure7.py --Hr 1 3 7 --seeds 0 1 2 --policies linear
     python baselines/figure7.py --policies                 # LQ trackers only
@@ -47,8 +47,7 @@ from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, plot_preview_sweep, save_figure
-from gptrack_ctrl.regulator import POLICIES as LEARNER_POLICIES
-from gptrack_ctrl.regulator import SelfTuningRegulator
+from gptrack_ctrl.regulator import POLICIES, SelfTuningRegulator
 from gptrack_ctrl.simulate import evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
@@ -56,7 +55,6 @@ HORIZON_SECONDS = 3.0  # the paper's receding horizon: 20 steps of 0.15 s
 LQ_NAMES = ("LQ H=20", "LQ inf")
 NMPC_NAME = "NMPC H=20"
 NMPC_SUBSTEPS = 3  # RK4 substeps of the NMPC prediction model (within 1e-4 of the plant's 75)
-POLICIES = ("linear", "quadratic")  # the paper's; --policies may add the learner's other ones
 #: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: a worker that has compiled a few dozen JAX shapes can run out of memory (seen in a 54-fit ablation)
@@ -191,7 +189,7 @@ def summarise(records: list[dict], args: dict, out: Path) -> str:
     Hrs = sorted({r["Hr"] for r in records})
     found = {r["controller"] for r in records if r["kind"] == "lq"}
     lq_names = [n for n in LQ_NAMES if n in found] + sorted(found - set(LQ_NAMES))
-    policies = [p for p in LEARNER_POLICIES if any(r["kind"] == "learned" and r["controller"] == p for r in records)]
+    policies = [p for p in POLICIES if any(r["kind"] == "learned" and r["controller"] == p for r in records)]
     lq = {(r["Hr"], r["controller"]): r for r in records if r["kind"] == "lq"}
     learned = {(Hr, p): sorted((r for r in records if r["kind"] == "learned" and r["Hr"] == Hr
                                 and r["controller"] == p), key=lambda r: r["seed"])
@@ -294,8 +292,9 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
-    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=LEARNER_POLICIES,
-                    help="learned policy structures (linear and quadratic); none: LQ only")
+    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=POLICIES,
+                    help="learned policy structures (all four: the paper's sine ones and their clipped forms); "
+                         "none: LQ only")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
     ap.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs (8)")
     ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")
