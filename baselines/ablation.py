@@ -1,4 +1,4 @@
-"""Ablation of the learner: each variant changes one setting of the default SelfTuningRegulator.
+"""Ablation of the learner: each variant changes one setting of a SelfTuningRegulator (sine linear or clipped policy).
 
 Every variant is fitted for the same preview horizons and seeds and evaluated on the same references as
 ``baselines/figure7.py`` (whose tasks it reuses: a fit or LQ tuning already in the Figure 7 records is not run
@@ -8,6 +8,7 @@ time of ``fit`` (its first fit of each shape in a worker includes the JAX compil
 
     python baselines/ablation.py --jobs 2                              # Hr 1 4 7, seeds 0 1 2, all variants
     python baselines/ablation.py --variants "one random run" --seeds 0
+    python baselines/ablation.py --Hr 1 4 6 7 --variants "clipped policy" "clipped, horizon 6 s"   # the clipped one
 """
 
 from __future__ import annotations
@@ -21,10 +22,11 @@ from figure7 import MAX_TASKS_PER_CHILD, _key, build_tasks, load_records, run_re
 
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
-#: one change each from the defaults; the robust policy searches also change the training law (they are meant to
-#: make a less conservative law safe), and the final search is added to one of them
+#: one change each from the sine linear policy (the learner's cart-pole default until the clipped policy), then
+#: one change each from the clipped one; the robust policy searches also change the training law (they are meant
+#: to make a less conservative law safe), and the final search is added to one of them
 VARIANTS: dict[str, dict] = {
-    "default": {},
+    "sine linear (the earlier default)": {"policy": "linear"},
     "one random run": {"initial_episodes": 1},
     "cart position in the GP": {"state_inputs": None},
     "train from rest": {"train_start": "rest"},
