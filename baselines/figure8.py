@@ -35,7 +35,7 @@ from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import design_lq_tracker, tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, save_figure
-from gptrack_ctrl.regulator import SelfTuningRegulator
+from gptrack_ctrl.regulator import POLICIES, SelfTuningRegulator
 from gptrack_ctrl.simulate import TipCost, Trajectory, evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
@@ -166,7 +166,8 @@ def plot(records: list[dict], path: Path) -> Path:
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policies", nargs="*", default=["quadratic"], choices=["linear", "quadratic"])
+    ap.add_argument("--policies", nargs="*", default=["quadratic"], choices=POLICIES,
+                    help="learned policies (quadratic, the paper's; saturated*: clipped at u_max)")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--iterations", type=int, default=None, help="learning iterations (the learner's default)")
     ap.add_argument("--learner-options", metavar="JSON", default="{}",
