@@ -8,7 +8,8 @@ time of ``fit`` (its first fit of each shape in a worker includes the JAX compil
 
     python baselines/ablation.py --jobs 2                              # Hr 1 4 7, seeds 0 1 2, all variants
     python baselines/ablation.py --variants "one random run" --seeds 0
-    python baselines/ablation.py --Hr 1 4 6 7 --variants "clipped policy" "clipped, horizon 6 s"   # the clipped one
+    python baselines/ablation.py --Hr 1 4 6 7 --variants "clipped policy" "clipped, horizon 6 s" \
+        --figure7 results/figure7_saturated        # the clipped learner, reusing the Figure 7 fits of its policy
 """
 
 from __future__ import annotations

@@ -62,7 +62,7 @@ def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: in
 
 
 def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool,
-                  nmpc_tail: int = 0) -> dict:
+                  nmpc_tail: int = 80) -> dict:
     """Tune the best-R LQ tracker on the true plant, evaluate it (and NMPC with its R).
 
     With ``nmpc_tail > 0`` the NMPC's terminal cost is the value matrix of the ``nmpc_tail``-step LQ law

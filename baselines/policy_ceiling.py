@@ -322,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="figure7.py records whose learned ratios are shown beside the ceiling")
     ap.add_argument("--out", default="results/policy_ceiling", help="output folder (results/policy_ceiling)")
     args = ap.parse_args(argv)
+    if args.angle_weight < 0 or (args.angle_weight > 0 and not 0 < args.angle_margin < np.pi / 2):
+        ap.error("need --angle-weight >= 0 and --angle-margin in (0, pi/2)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records_path = out / "records.jsonl"

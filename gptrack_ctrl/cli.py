@@ -98,7 +98,7 @@ def compare(args: argparse.Namespace) -> int:
 
 
 def learner(args: argparse.Namespace, plant: Plant, reference: LinearReference, Hr: int) -> SelfTuningRegulator:
-    """The self-tuning regulator of the comparison: the paper's policy for the plant unless ``--policy``."""
+    """The self-tuning regulator of the comparison: the learner's default policy for the plant unless ``--policy``."""
     return SelfTuningRegulator(plant, reference, Hr, policy=args.policy, progress=not args.quiet)
 
 
@@ -154,8 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the paper's single or double cart-pole and its reference")
     cmp_.add_argument("--Hr", type=_bounded(int, 1), default=3, help="preview samples (the double cart-pole uses 1)")
     cmp_.add_argument("--policy", choices=POLICIES, default=None,
-                      help="learned policy (default: the paper's for the plant, cartpole linear and double quadratic; "
-                           "saturated*: clipped at u_max like the LQ tracker)")
+                      help="learned policy (default: saturated on the cartpole, the paper's quadratic on the double; "
+                           "saturated*: clipped at u_max like the LQ tracker, linear/quadratic: the paper's sine)")
     cmp_.add_argument("--seed", type=_bounded(int, 0), default=0, help="seed of the learner and the evaluation")
     cmp_.add_argument("--iterations", type=_bounded(int, 0), default=8,
                       help="learning iterations after the random inputs")

@@ -197,7 +197,7 @@ class LQTracker:
         :math:`u_k` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`, the joint of :math:`(x^{tr}_k, u_k)`
         treated as Gaussian (moment matching, as in the learned propagation). So a learned policy can be
         scored under the linear model, as an LQ policy can under the GP model
-        (``long_term_cost(LinearPolicy.from_lq(tracker), ...)``).
+        (``long_term_cost(SaturatedLinearPolicy.from_lq(tracker), ...)``, the tracker's own clipped law).
 
         Parameters
         ----------

@@ -346,7 +346,9 @@ def design_nmpc_tracker(plant: Plant, Hr: int, *, Q: object, R: object, referenc
         passed; its ``Hr``, ``n`` and ``p`` must match) or a symmetric PSD matrix. With the ``P`` of a
         receding-horizon LQ tracker of horizon ``H_P`` designed with the same ``Q``, ``R`` and reference, the
         quadratic NMPC on a linear plant gives that law's input for horizon ``H + H_P``; on a nonlinear plant it
-        is the linearisation's cost-to-go after ``H`` nonlinear steps. Both NLPs use it with ``cost="tip"``.
+        is the linearisation's cost-to-go after ``H`` nonlinear steps. Both NLPs use it with ``cost="tip"``,
+        unscaled: near the reference the tip stage is ``8 d^2`` where the quadratic one is ``d^2``, so there
+        the terminal weight counts 8 times less against the stages than in the quadratic problem.
         Default: none (the stage cost at ``H``).
     solver_options : dict, optional
         IPOPT options overriding :data:`IPOPT_OPTIONS` (e.g. ``{"max_iter": 50}``).

@@ -13,7 +13,8 @@ from tqdm.auto import tqdm
 
 from ._checks import check_rng, positive_int
 from .costs import StageCost
-from .propagate import Policy, long_term_cost
+from .policies import Policy
+from .propagate import long_term_cost
 from .reference import LinearReference
 
 

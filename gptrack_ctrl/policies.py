@@ -12,7 +12,7 @@ and two clipped ones, the form of an LQ tracker with an input bound (one input):
 - :class:`SaturatedLinearPolicy`: ``u = clip(K x_tr + b, -u_max, u_max)``;
 - :class:`SaturatedQuadraticPolicy`: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``.
 
-The sine squashes every input below the linear law's (``sin v < v``), so the sine image of an LQ gain drops
+The sine squashes every input below the linear law's (``|sin v| < |v|``), so the sine image of an LQ gain drops
 the pole where the clipped LQ law does not; the clipped classes hold the LQ law itself.
 
 For a Gaussian input ``x_tr ~ N(mean, cov)`` each policy returns ``(M, S, C)``: the mean ``E[u]`` [m], the
@@ -207,7 +207,8 @@ def clip_moments(mean_v: Array, var_v: Array, u_max: Array) -> tuple[Array, Arra
     ----------
     mean_v : Array []
     var_v : Array []
-        Non-negative; a variance of 0 gives the deterministic clip (a 1e-300 floor keeps the gradient finite).
+        Non-negative; a variance of 0 gives the deterministic clip and its derivatives (a 1e-300 floor under the
+        square root), except at ``mean_v = ±u_max`` exactly, where the clip has a kink.
     u_max : Array []
 
     Returns
@@ -219,14 +220,17 @@ def clip_moments(mean_v: Array, var_v: Array, u_max: Array) -> tuple[Array, Arra
     Z : Array []
         ``P(|v| < u_max)``, the gain of the input-output covariance.
     """
-    s = jnp.sqrt(jnp.maximum(var_v, 0.0) + 1e-300)
+    # where (not maximum) so that the gradient at var_v = 0 is the branch's own, not half of it
+    s = jnp.sqrt(jnp.where(var_v >= 0.0, var_v, 0.0) + 1e-300)
     alpha, beta = (-u_max - mean_v) / s, (u_max - mean_v) / s
     pdf_a, pdf_b = norm.pdf(alpha), norm.pdf(beta)
     low, high = norm.cdf(alpha), norm.cdf(-beta)  # P(v < -u_max), P(v > u_max)
-    Z = jnp.clip(1.0 - low - high, 0.0, 1.0)
+    # P(|v| < u_max) as a difference of two small tails when the mean is beyond a bound (no cancellation)
+    Z = jnp.where(mean_v >= 0.0, norm.cdf(beta) - norm.cdf(alpha), norm.cdf(-alpha) - norm.cdf(-beta))
     M = u_max * (high - low) + mean_v * Z + s * (pdf_a - pdf_b)
     M2 = u_max**2 * (low + high) + (mean_v**2 + s**2) * Z + s * ((mean_v - u_max) * pdf_a - (mean_v + u_max) * pdf_b)
-    return M, jnp.maximum(M2 - M**2, 0.0), Z
+    S = M2 - M**2
+    return M, jnp.where(S >= 0.0, S, 0.0), Z
 
 
 def pairwise_product_moments(mean: Array, cov: Array) -> tuple[Array, Array, Array]:
@@ -325,8 +329,8 @@ def quadratic_moments(
 
 def _check_u_max(u_max: object, m: int) -> np.ndarray:
     if u_max is None:
-        raise ValueError("u_max must be given (positive scalar or array of shape [m]); the sine policy "
-                         "saturates at +-u_max")
+        raise ValueError("u_max must be given (positive scalar or array of shape [m]); the policies "
+                         "saturate at +-u_max")
     arr = np.asarray(u_max, dtype=float)
     if arr.ndim == 0:
         arr = np.full(m, float(arr))
@@ -401,7 +405,7 @@ class _Policy:
 
     # --- pure JAX -----------------------------------------------------------------------------------
     def jax_v(self, x: Array) -> Array:
-        """Pure pre-sine signal ``v(x)`` for ``x`` [..., q] -> [..., m]."""
+        """Pure pre-squash signal ``v(x)`` for ``x`` [..., q] -> [..., m] (before the sine or the clip)."""
         raise NotImplementedError
 
     def jax_apply(self, x: Array) -> Array:
@@ -659,7 +663,7 @@ class SaturatedLinearPolicy(_Policy):
         return cls(-K, np.zeros(K.shape[0]), tracker.u_max)
 
     @classmethod
-    def from_linear(cls, policy: LinearPolicy) -> SaturatedLinearPolicy:
+    def from_sine(cls, policy: LinearPolicy) -> SaturatedLinearPolicy:
         """The clipped policy with the small-signal gain of a sine policy: ``K_sat = u_max K``, ``b_sat = u_max b``."""
         if not isinstance(policy, LinearPolicy):
             raise TypeError(f"policy must be a LinearPolicy, got {type(policy).__name__}")
@@ -671,7 +675,7 @@ class SaturatedLinearPolicy(_Policy):
         cls, q: int, m: int, u_max: object, rng: np.random.Generator, scale: float = 0.1
     ) -> SaturatedLinearPolicy:
         """Random initialisation: ``K_ij ~ N(0, (scale u_max)^2)``, ``b = 0`` (``m`` must be 1)."""
-        return cls.from_linear(LinearPolicy.random(q, m, u_max, rng, scale))
+        return cls.from_sine(LinearPolicy.random(q, m, u_max, rng, scale))
 
 
 @jax.tree_util.register_pytree_node_class

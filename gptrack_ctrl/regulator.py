@@ -175,9 +175,11 @@ class SelfTuningRegulator:
     Hr : int
         Preview samples.
     policy : {"linear", "quadratic", "saturated", "saturated-quadratic"}, optional
-        Policy structure; the paper's choice for the plant by default. ``"linear"``/``"quadratic"``: the
-        paper's sine-squashed policies. ``"saturated"``: ``u = clip(K x_tr + b, -u_max, u_max)``
-        (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the form of the LQ tracker;
+        Policy structure; by default the plant's (``PAPER_SETTINGS``): the paper's quadratic policy on the
+        double cart-pole, the clipped linear one on the cart-pole (the paper's is the sine linear).
+        ``"linear"``/``"quadratic"``: the paper's sine-squashed policies. ``"saturated"``:
+        ``u = clip(K x_tr + b, -u_max, u_max)`` (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the
+        form of the LQ tracker;
         ``"saturated-quadratic"``: the clipped quadratic policy. The clipped ones take one input.
     horizon : float, optional
         Prediction horizon in seconds (``round(horizon / dt)`` steps); the paper's by default.
@@ -196,7 +198,7 @@ class SelfTuningRegulator:
     rollout_seconds : float
         Length of each learning rollout.
     warm_start : {None, "lq"}
-        ``"lq"`` starts the policy search from the small-signal equivalent of an LQ tracker designed on the
+        ``"lq"`` starts the policy search from an LQ tracker designed on the
         plant's linearisation (uses the plant model); ``None`` from a small random policy.
     x0_std : float, optional
         Std of the initial state (about upright), for the rollouts and the initial belief; 0.1 by default, 0.03
@@ -376,7 +378,7 @@ class SelfTuningRegulator:
         if self.policy_kind == "quadratic":
             return QuadraticPolicy.from_linear(linear)
         if self.policy_kind.startswith("saturated"):
-            return self._clipped(SaturatedLinearPolicy.from_linear(linear))
+            return self._clipped(SaturatedLinearPolicy.from_sine(linear))
         return linear
 
     def _clipped(self, policy: SaturatedLinearPolicy) -> Policy:
@@ -484,7 +486,8 @@ class SelfTuningRegulator:
         return predicted, t_gp, result, fallback
 
     def model_lq_policies(self) -> list[Policy]:
-        """Small-signal LQ trackers designed on the GP model's own linearisation, one per ``model_lq_R``.
+        """LQ trackers designed on the GP model's own linearisation, one per ``model_lq_R``, as policies of the
+        learner's kind (the clipped kinds hold the LQ law itself, the sine ones its small-signal image).
 
         The LQ problem is the tracking problem of the cost, ``Q = c^T c`` on the tracking error, on
         :meth:`DynamicsModel.linearize` about upright: a start for the policy search that uses the data only.

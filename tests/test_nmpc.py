@@ -68,10 +68,14 @@ def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q, 
     assert nmpc.failures == 0
 
 
-def test_terminal_lq_weight_lengthens_the_horizon(linear_cartpole, reference, Q):
+@pytest.mark.parametrize("kind", ["first order", "sinusoid"])
+def test_terminal_lq_weight_lengthens_the_horizon(linear_cartpole, reference, Q, kind):
     # On a linear plant, H nonlinear-model steps followed by the cost-to-go of an H_P-step LQ law are the
-    # (H + H_P)-step problem: the NMPC input equals that receding-horizon LQ input.
+    # (H + H_P)-step problem: the NMPC input equals that receding-horizon LQ input. With the sinusoid (p = 2)
+    # the terminal state holds Hr two-entry samples beyond the horizon.
     plant, H_P = linear_cartpole, 15
+    if kind == "sinusoid":
+        reference = LinearReference.sinusoid(0.8, plant.dt, 0.6, cart_position_map(4, 2))
     sys = plant.linearize()
     tail = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H_P)
     lq = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H + H_P, u_max=plant.u_max)

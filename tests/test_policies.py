@@ -1,4 +1,4 @@
-"""Tests of the sine-squashed linear and quadratic policies, the clipped linear policy, and their Gaussian moments."""
+"""Tests of the sine-squashed and clipped linear and quadratic policies and their Gaussian moments."""
 
 from __future__ import annotations
 
@@ -358,6 +358,17 @@ def test_clipped_quadratic_moments_exact_under_moment_matched_v() -> None:
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
+def test_clip_moments_gradient_at_zero_variance_is_the_clips() -> None:
+    with jax.enable_x64(True):
+        for mu, inside in ((0.3, 1.0), (1.7, 0.0)):
+            dM, dS, _ = (jax.grad(lambda m, v, i=i: clip_moments(m, v, jnp.asarray(1.0))[i], argnums=(0, 1))(
+                jnp.asarray(mu), jnp.asarray(0.0)) for i in range(3))
+            assert float(dM[0]) == pytest.approx(inside) and float(dS[1]) == pytest.approx(inside)
+            eps = 1e-8  # the one-sided difference from the deterministic input agrees
+            M1, S1, _ = clip_moments(jnp.asarray(mu), jnp.asarray(eps), jnp.asarray(1.0))
+            assert float(S1) / eps == pytest.approx(inside, abs=1e-6)
+
+
 def test_clip_moments_reduce_to_the_clip_of_a_point() -> None:
     with jax.enable_x64(True):
         for mu in (-3.0, -0.5, 0.0, 1.2, 4.0):
@@ -384,7 +395,7 @@ def test_clipped_policy_from_lq_is_the_lq_tracker() -> None:
     assert 0 < np.mean(np.abs(u) == plant.u_max) < 1  # both sides of the bound are exercised
     np.testing.assert_allclose(u, np.stack([lq.action(xi) for xi in x]), rtol=1e-14, atol=1e-12)
     sine = LinearPolicy.from_lq(lq)
-    np.testing.assert_allclose(SaturatedLinearPolicy.from_linear(sine).K, policy.K, rtol=1e-14)
+    np.testing.assert_allclose(SaturatedLinearPolicy.from_sine(sine).K, policy.K, rtol=1e-14)
     with pytest.raises(ValueError, match="u_max"):
         SaturatedLinearPolicy.from_lq(SimpleNamespace(K=lq.K, u_max=None))
 
@@ -395,7 +406,7 @@ def test_clipped_policy_takes_one_input() -> None:
     with pytest.raises(ValueError, match="one input"):
         SaturatedLinearPolicy.random(3, 2, 1.0, np.random.default_rng(0))
     with pytest.raises(TypeError, match="LinearPolicy"):
-        SaturatedLinearPolicy.from_linear(QuadraticPolicy.random(3, 1, 1.0, np.random.default_rng(0)))
+        SaturatedLinearPolicy.from_sine(QuadraticPolicy.random(3, 1, 1.0, np.random.default_rng(0)))
     with pytest.raises(ValueError, match="one input"):
         SaturatedQuadraticPolicy(np.ones((2, 2)), np.ones((2, 3)), [0.0, 0.0], 1.0)
     with pytest.raises(TypeError, match="SaturatedLinearPolicy"):
