@@ -1,4 +1,4 @@
-"""Best-R LQ tracking baseline on the cart-pole for preview lengths Hr = 1..7 (the closing note of issue 3).
+"""Best-R LQ tracking baseline on the cart-pole for preview lengths Hr = 1..7.
 
 For every preview length and both control laws (infinite horizon, and the paper's receding horizon of 3 s),
 the input weight R is swept on a log grid; every tracker is designed on the exact linearisation with

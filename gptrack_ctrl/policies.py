@@ -737,8 +737,7 @@ Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadr
 POLICY_TYPES = (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy)
 
 _KINDS: dict[str, type[_Policy]] = {"linear": LinearPolicy, "quadratic": QuadraticPolicy,
-                                        "saturated": SaturatedLinearPolicy,
-                                        "saturated-quadratic": SaturatedQuadraticPolicy}
+                                    "saturated": SaturatedLinearPolicy, "saturated-quadratic": SaturatedQuadraticPolicy}
 
 
 def _check_scale(scale: object) -> float:
