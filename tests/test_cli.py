@@ -32,7 +32,7 @@ def test_help_shows_defaults_without_rst(monkeypatch, capsys):
     assert info.value.code == 0 and "``" not in text and ":class:" not in text
     for default in ("(default: 3)", "(default: 8)", "(default: 20)", "(default: 30.0)", "(default: gptrack_out)"):
         assert default in text
-    assert "the paper's for the plant" in text and "(default: None)" not in text
+    assert "default: saturated on the cartpole" in " ".join(text.split()) and "(default: None)" not in text
     assert main([]) == 0 and "compare" in capsys.readouterr().out
 
 
