@@ -340,6 +340,15 @@ def _check_u_max(u_max: object, m: int) -> np.ndarray:
     return arr
 
 
+def _lq_law(tracker: Any, target: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(K [m, q], u_max [m])`` of an LQ tracker ``u = clip(-K x_tr, -u_max, u_max)``, mapped to ``target``."""
+    K = as_array("tracker.K", getattr(tracker, "K", None), (None, None))
+    if getattr(tracker, "u_max", None) is None:
+        raise ValueError(f"tracker.u_max is None: design the LQ tracker with u_max (e.g. plant.u_max) "
+                         f"to map it to {target}")
+    return K, _check_u_max(tracker.u_max, K.shape[0])
+
+
 class _Policy:
     """Shared machinery of the policies: a JAX pytree whose leaves are the parameter arrays.
 
@@ -524,11 +533,7 @@ class LinearPolicy(_Policy):
             Anything with ``K`` [m, q] and ``u_max`` (positive float or [m]; ``None`` is rejected because the
             sine policy needs a saturation level).
         """
-        K = as_array("tracker.K", getattr(tracker, "K", None), (None, None))
-        if getattr(tracker, "u_max", None) is None:
-            raise ValueError("tracker.u_max is None: design the LQ tracker with u_max (e.g. plant.u_max) "
-                             "to map it to a sine-squashed LinearPolicy")
-        u_max = _check_u_max(tracker.u_max, K.shape[0])
+        K, u_max = _lq_law(tracker, "a sine-squashed LinearPolicy")
         return cls(-K / u_max[:, None], np.zeros(K.shape[0]), u_max)
 
     @classmethod
@@ -602,8 +607,29 @@ class QuadraticPolicy(_Policy):
         return cls(K, L, np.zeros(m), u_max)
 
 
+class _ClippedPolicy(_Policy):
+    """Shared part of the clipped policies: one input, ``u = clip(v, -u_max, u_max)``, and the moments of the
+    clip of a Gaussian ``v`` (:func:`clip_moments`). The moments of two clipped inputs need the bivariate normal
+    distribution, so these classes take one input."""
+
+    def __init__(self, K: object, b: object, u_max: object) -> None:
+        super().__init__(K, b, u_max)
+        if self.m != 1:
+            raise ValueError(f"{type(self).__name__} takes one input, K has m = {self.m} rows")
+
+    def jax_apply(self, x: Array) -> Array:
+        """Pure ``u = clip(v(x), -u_max, u_max)`` for ``x`` [..., q] -> [..., 1]."""
+        u_max = jnp.asarray(self.u_max)
+        return jnp.clip(self.jax_v(x), -u_max, u_max)
+
+    def _clip(self, mean_v: Array, var_v: Array, cov_xv: Array) -> tuple[Array, Array, Array]:
+        """``(M [1], S [1, 1], C [q, 1])`` of the clip of ``v ~ N(mean_v, var_v)`` with ``cov(x_tr, v) = cov_xv``."""
+        M, S, Z = clip_moments(mean_v, var_v, jnp.asarray(self.u_max)[0])
+        return M[None], S[None, None], cov_xv * Z
+
+
 @jax.tree_util.register_pytree_node_class
-class SaturatedLinearPolicy(_Policy):
+class SaturatedLinearPolicy(_ClippedPolicy):
     """Linear policy clipped at the input bound: ``u = clip(K x_tr + b, -u_max, u_max)``, one input.
 
     The form of an LQ tracker with an input bound (:meth:`from_lq` is that tracker exactly). Its Gaussian
@@ -621,31 +647,17 @@ class SaturatedLinearPolicy(_Policy):
 
     Notes
     -----
-    A pytree with leaves ``(K, b)``; flat parameter order (:attr:`params`): ``[K.ravel() (q), b (1)]``. The
-    moments of two clipped inputs need the bivariate normal distribution, so the class takes one input.
+    A pytree with leaves ``(K, b)``; flat parameter order (:attr:`params`): ``[K.ravel() (q), b (1)]``.
     """
 
     kind: ClassVar[str] = "saturated"
     _fields: ClassVar[tuple[str, ...]] = ("K", "b")
-
-    def __init__(self, K: object, b: object, u_max: object) -> None:
-        super().__init__(K, b, u_max)
-        if self.m != 1:
-            raise ValueError(f"SaturatedLinearPolicy takes one input, K has m = {self.m} rows")
-
-    def jax_v(self, x: Array) -> Array:
-        return x @ jnp.asarray(self.K).T + self.b
-
-    def jax_apply(self, x: Array) -> Array:
-        """Pure ``u = clip(K x + b, -u_max, u_max)`` for ``x`` [..., q] -> [..., 1]."""
-        u_max = jnp.asarray(self.u_max)
-        return jnp.clip(self.jax_v(x), -u_max, u_max)
+    jax_v = LinearPolicy.jax_v
 
     def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
         K = jnp.asarray(self.K)
         cov_xv = cov @ K.T  # [q, 1]
-        M, S, Z = clip_moments(K[0] @ mean + self.b[0], K[0] @ cov_xv[:, 0], jnp.asarray(self.u_max)[0])
-        return M[None], S[None, None], cov_xv * Z
+        return self._clip(K[0] @ mean + self.b[0], K[0] @ cov_xv[:, 0], cov_xv)
 
     @classmethod
     def from_lq(cls, tracker: Any) -> SaturatedLinearPolicy:
@@ -656,11 +668,8 @@ class SaturatedLinearPolicy(_Policy):
         tracker : object
             Anything with ``K`` [1, q] and a positive ``u_max`` (``None`` is rejected: the policy needs a bound).
         """
-        K = as_array("tracker.K", getattr(tracker, "K", None), (None, None))
-        if getattr(tracker, "u_max", None) is None:
-            raise ValueError("tracker.u_max is None: design the LQ tracker with u_max (e.g. plant.u_max) "
-                             "to map it to a SaturatedLinearPolicy")
-        return cls(-K, np.zeros(K.shape[0]), tracker.u_max)
+        K, u_max = _lq_law(tracker, "a SaturatedLinearPolicy")
+        return cls(-K, np.zeros(K.shape[0]), u_max)
 
     @classmethod
     def from_sine(cls, policy: LinearPolicy) -> SaturatedLinearPolicy:
@@ -679,7 +688,7 @@ class SaturatedLinearPolicy(_Policy):
 
 
 @jax.tree_util.register_pytree_node_class
-class SaturatedQuadraticPolicy(_Policy):
+class SaturatedQuadraticPolicy(_ClippedPolicy):
     """Quadratic policy clipped at the input bound: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``, one input.
 
     ``z_tr`` as in :class:`QuadraticPolicy`. The moments of ``v`` are exact (:func:`quadratic_v_moments`); the
@@ -701,25 +710,16 @@ class SaturatedQuadraticPolicy(_Policy):
     kind: ClassVar[str] = "saturated-quadratic"
     _fields: ClassVar[tuple[str, ...]] = ("K", "L", "b")
 
+    jax_v = QuadraticPolicy.jax_v
+
     def __init__(self, K: object, L: object, b: object, u_max: object) -> None:
         super().__init__(K, b, u_max)
-        if self.m != 1:
-            raise ValueError(f"SaturatedQuadraticPolicy takes one input, K has m = {self.m} rows")
         self.L = read_only_copy(as_array("L", L, (self.m, n_pairs(self.q))))
-
-    def jax_v(self, x: Array) -> Array:
-        return x @ jnp.asarray(self.K).T + pairwise_products(x) @ jnp.asarray(self.L).T + self.b
-
-    def jax_apply(self, x: Array) -> Array:
-        """Pure ``u = clip(v(x), -u_max, u_max)`` for ``x`` [..., q] -> [..., 1]."""
-        u_max = jnp.asarray(self.u_max)
-        return jnp.clip(self.jax_v(x), -u_max, u_max)
 
     def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
         mean_v, cov_v, cov_xv = quadratic_v_moments(jnp.asarray(self.K), jnp.asarray(self.L), jnp.asarray(self.b),
                                                     mean, cov)
-        M, S, Z = clip_moments(mean_v[0], cov_v[0, 0], jnp.asarray(self.u_max)[0])
-        return M[None], S[None, None], cov_xv * Z
+        return self._clip(mean_v[0], cov_v[0, 0], cov_xv)
 
     @classmethod
     def from_linear(cls, policy: SaturatedLinearPolicy) -> SaturatedQuadraticPolicy:
@@ -734,10 +734,11 @@ _v_moments = jax.jit(lambda policy, mean, cov: quadratic_v_moments(
 
 #: any policy of the package
 Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy
-POLICY_TYPES = (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy)
 
-_KINDS: dict[str, type[_Policy]] = {"linear": LinearPolicy, "quadratic": QuadraticPolicy,
-                                    "saturated": SaturatedLinearPolicy, "saturated-quadratic": SaturatedQuadraticPolicy}
+_KINDS: dict[str, type[_Policy]] = {cls.kind: cls for cls in
+                                    (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy)}
+#: the policy classes, in the order of their kinds
+POLICY_TYPES = tuple(_KINDS.values())
 
 
 def _check_scale(scale: object) -> float:

@@ -25,6 +25,7 @@ from .lq import LQTracker, design_lq_tracker
 from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
+    POLICY_TYPES,
     LinearPolicy,
     Policy,
     QuadraticPolicy,
@@ -37,7 +38,9 @@ from .reference import LinearReference, augmented_state
 from .simulate import Trajectory, default_cost, simulate
 
 #: the learner's policy structures: the paper's two sine-squashed ones and their clipped forms
-POLICIES = ("linear", "quadratic", "saturated", "saturated-quadratic")
+POLICIES = tuple(cls.kind for cls in POLICY_TYPES)
+#: the quadratic kinds, built from a linear policy of their family
+_QUADRATIC = {cls.kind: cls for cls in (QuadraticPolicy, SaturatedQuadraticPolicy)}
 
 #: per plant: the paper's prediction horizon (s), the policy (on the cart-pole the clipped form of the paper's
 #: linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not), the
@@ -371,25 +374,21 @@ class SelfTuningRegulator:
             lq = design_lq_tracker(self.plant.linearize(), self.Hr, Q=np.outer(c, c), R=1e-2 * np.eye(self.plant.m),
                                    reference=self.reference, horizon=self.H, u_max=u_max)
             return self._from_lq(lq)
-        return self._from_linear(LinearPolicy.random(self.q, self.plant.m, u_max, rng, 0.1))
+        return self._as_kind(self._linear_class.random(self.q, self.plant.m, u_max, rng, 0.1))
 
-    def _from_linear(self, linear: LinearPolicy) -> Policy:
-        """A sine policy as the learner's policy kind (same small-signal gain)."""
-        if self.policy_kind == "quadratic":
-            return QuadraticPolicy.from_linear(linear)
-        if self.policy_kind.startswith("saturated"):
-            return self._clipped(SaturatedLinearPolicy.from_sine(linear))
-        return linear
+    @property
+    def _linear_class(self) -> type[LinearPolicy] | type[SaturatedLinearPolicy]:
+        """The linear member of the learner's policy family: clipped or sine-squashed."""
+        return SaturatedLinearPolicy if self.policy_kind.startswith("saturated") else LinearPolicy
 
-    def _clipped(self, policy: SaturatedLinearPolicy) -> Policy:
-        """A clipped linear policy as the learner's clipped kind."""
-        return SaturatedQuadraticPolicy.from_linear(policy) if self.policy_kind == "saturated-quadratic" else policy
+    def _as_kind(self, linear: LinearPolicy | SaturatedLinearPolicy) -> Policy:
+        """A linear policy of the learner's family as the learner's kind (the quadratic ones with ``L = 0``)."""
+        quadratic = _QUADRATIC.get(self.policy_kind)
+        return linear if quadratic is None else quadratic.from_linear(linear)
 
     def _from_lq(self, lq: LQTracker) -> Policy:
-        """An LQ tracker as the learner's policy kind: itself for the clipped kinds, its small-signal image else."""
-        if self.policy_kind.startswith("saturated"):
-            return self._clipped(SaturatedLinearPolicy.from_lq(lq))
-        return self._from_linear(LinearPolicy.from_lq(lq))
+        """An LQ tracker as the learner's kind: the law itself for the clipped kinds, its small-signal image else."""
+        return self._as_kind(self._linear_class.from_lq(lq))
 
     @property
     def controller(self) -> LearnedTracker:
