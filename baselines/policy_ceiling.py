@@ -48,6 +48,7 @@ from scipy.optimize import minimize
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.lq import tune_lq_tracker
+from gptrack_ctrl.nmpc import _tip_stage
 from gptrack_ctrl.plants.base import Plant
 from gptrack_ctrl.policies import (
     LinearPolicy,
@@ -59,7 +60,7 @@ from gptrack_ctrl.policies import (
 )
 from gptrack_ctrl.reference import LinearReference
 from gptrack_ctrl.regulator import LearnedTracker
-from gptrack_ctrl.simulate import TipCost, evaluate
+from gptrack_ctrl.simulate import evaluate
 
 
 def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: int, rng: np.random.Generator,
@@ -128,7 +129,7 @@ def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
     return v + rest[0]
 
 
-def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]],
+def rollout_objective(plant: Plant, S: np.ndarray, kind: str, Hr: int, rollouts: list[dict[str, np.ndarray]],
                       angle_margin: float | None = None, angle_weight: float = 0.0) -> tuple[ca.Function, int]:
     """The search's objective over fixed rollouts, as one CasADi function with its exact gradient.
 
@@ -136,8 +137,8 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
     ----------
     plant : Plant
         A one-input plant; its own discrete map ``plant.F`` and process noise ``plant.noise_std``.
-    cost : TipCost
-        The evaluation's stage cost on ``[x; r_k]``.
+    S : ndarray [n, p]
+        The reference map; the stage cost is the evaluation's (the NMPC's symbolic tip cost of ``[x; r_k]``).
     kind : {"linear", "quadratic", "saturated"}
         The sine policies ``u = u_max sin(v)``, or the clipped linear one ``u = clip(v, -u_max, u_max)``.
     Hr : int
@@ -168,10 +169,7 @@ def rollout_objective(plant: Plant, cost: TipCost, kind: str, Hr: int, rollouts:
                                                           ("theta", n_theta)))
     pre = policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q)
     u = ca.fmin(ca.fmax(pre, -u_max), u_max) if kind == "saturated" else u_max * ca.sin(pre)
-    angles = list(cost.angles)
-    t = ca.vertcat(*[f(x[i]) for i in angles for f in (ca.sin, ca.cos)])
-    e = ca.mtimes(ca.DM(cost.G_x), ca.vertcat(x, prev[:p])) + ca.mtimes(ca.DM(cost.G_t), t) + ca.DM(cost.g)
-    c = 1 - ca.exp(-0.5 * ca.sumsqr(e) / cost.sigma_c**2)
+    c = _tip_stage(plant, np.asarray(S, dtype=float))(x, prev[:p])
     # A dropped link is absorbing, at cost 1: the evaluation counts the rollout as a fall whatever follows, and
     # the gradient through a spinning pole (chaotic over tens of steps) would only mislead the search.
     tilt = ca.fabs(x[list(plant.angle_indices)])
@@ -220,8 +218,7 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
               "saturated": SaturatedLinearPolicy.from_lq(lq).params}[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
-    cost = TipCost(plant, reference.S)
-    f, _ = rollout_objective(plant, cost, kind, Hr, rollouts, args.angle_margin, args.angle_weight)
+    f, _ = rollout_objective(plant, reference.S, kind, Hr, rollouts, args.angle_margin, args.angle_weight)
     calls = []
 
     def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:

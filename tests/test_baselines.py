@@ -72,7 +72,7 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     from gptrack_ctrl.lq import design_lq_tracker
     from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy
     from gptrack_ctrl.regulator import LearnedTracker
-    from gptrack_ctrl.simulate import TipCost, evaluate
+    from gptrack_ctrl.simulate import evaluate
 
     plant, reference, _ = paper_problem("cartpole")
     Hr, T, n = 2, 25, 3
@@ -89,7 +89,7 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     table = evaluate([LearnedTracker(policy, n=plant.n, p=1, Hr=Hr, dt=plant.dt)], plant, reference, n, T,
                      np.random.default_rng(3))
     rollouts = ceiling.draw_rollouts(plant, reference, n, T, Hr, np.random.default_rng(3))
-    f, n_theta = ceiling.rollout_objective(plant, TipCost(plant, reference.S), kind, Hr, rollouts)
+    f, n_theta = ceiling.rollout_objective(plant, reference.S, kind, Hr, rollouts)
     assert n_theta == theta.size
     J, g = (np.asarray(a, dtype=float).ravel() for a in f(theta))
     assert J[0] == pytest.approx(table.mean[0], rel=1e-6)  # summation order differs
@@ -104,12 +104,11 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
 
 def test_policy_ceiling_treats_a_dropped_pole_as_absorbing_at_cost_one(ceiling):
     from gptrack_ctrl.cli import paper_problem
-    from gptrack_ctrl.simulate import TipCost
 
     plant, reference, _ = paper_problem("cartpole")
     rollouts = ceiling.draw_rollouts(plant, reference, 1, 10, 1, np.random.default_rng(0))
     rollouts[0]["x0"] = np.array([0.0, 0.0, 2.0, 0.0])  # already down
-    f, n_theta = ceiling.rollout_objective(plant, TipCost(plant, reference.S), "linear", 1, rollouts)
+    f, n_theta = ceiling.rollout_objective(plant, reference.S, "linear", 1, rollouts)
     J, g = f(np.ones(n_theta))
     assert float(J) == 1.0 and np.all(np.asarray(g) == 0)
 
@@ -135,7 +134,7 @@ def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(c
     from gptrack_ctrl.lq import design_lq_tracker
     from gptrack_ctrl.policies import LinearPolicy
     from gptrack_ctrl.regulator import LearnedTracker
-    from gptrack_ctrl.simulate import TipCost, evaluate
+    from gptrack_ctrl.simulate import evaluate
 
     plant, reference, _ = paper_problem("cartpole")
     Hr, T, n, weight, margin = 1, 30, 2, 3.0, 0.02
@@ -151,9 +150,8 @@ def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(c
     penalty = weight * np.mean(np.sum(np.maximum(tilt - margin, 0) ** 2, axis=1))
     assert penalty > 1e-4 and not table.fell.any()
     rollouts = ceiling.draw_rollouts(plant, reference.stationary(), n, T, Hr, np.random.default_rng(5))
-    cost = TipCost(plant, reference.S)
-    plain, _ = ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts)
-    warned, _ = ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts, margin, weight)
+    plain, _ = ceiling.rollout_objective(plant, reference.S, "linear", Hr, rollouts)
+    warned, _ = ceiling.rollout_objective(plant, reference.S, "linear", Hr, rollouts, margin, weight)
     assert float(warned(theta)[0]) - float(plain(theta)[0]) == pytest.approx(penalty, rel=1e-6)
     with pytest.raises(ValueError, match="angle_margin"):
-        ceiling.rollout_objective(plant, cost, "linear", Hr, rollouts, 2.0, weight)
+        ceiling.rollout_objective(plant, reference.S, "linear", Hr, rollouts, 2.0, weight)
