@@ -49,12 +49,17 @@ def linear_cartpole(cartpole: CartPole) -> Plant:
                           u_max=1e3, tracking_output=cartpole.tracking_output, name="LinearCartPole")
 
 
-@pytest.mark.parametrize("kind", ["first order", "sinusoid"])
-def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q, kind):
-    # the sinusoid's samples are [position, rate] (p = 2), which checks how the samples are laid out in the NLP
-    plant = linear_cartpole
-    if kind == "sinusoid":
-        reference = LinearReference.sinusoid(0.8, plant.dt, 0.6, cart_position_map(4, 2))
+@pytest.fixture(scope="module", params=["first order", "sinusoid"])
+def both_references(request, reference, cartpole) -> LinearReference:
+    """The first-order reference, and a sinusoid whose samples are [position, rate] (p = 2): it checks how the
+    samples are laid out in the NLP."""
+    if request.param == "sinusoid":
+        return LinearReference.sinusoid(0.8, cartpole.dt, 0.6, cart_position_map(4, 2))
+    return reference
+
+
+def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, both_references, Q):
+    plant, reference = linear_cartpole, both_references
     lq = design_lq_tracker(plant.linearize(), Hr, Q=Q, R=1e-2, reference=reference, horizon=H, u_max=plant.u_max)
     nmpc = design_nmpc_tracker(plant, Hr, Q=Q, R=1e-2, reference=reference, horizon=H)
     rng = np.random.default_rng(0)
@@ -68,14 +73,11 @@ def test_linear_plant_equals_receding_horizon_lq(linear_cartpole, reference, Q, 
     assert nmpc.failures == 0
 
 
-@pytest.mark.parametrize("kind", ["first order", "sinusoid"])
-def test_terminal_lq_weight_lengthens_the_horizon(linear_cartpole, reference, Q, kind):
+def test_terminal_lq_weight_lengthens_the_horizon(linear_cartpole, both_references, Q):
     # On a linear plant, H nonlinear-model steps followed by the cost-to-go of an H_P-step LQ law are the
     # (H + H_P)-step problem: the NMPC input equals that receding-horizon LQ input. With the sinusoid (p = 2)
     # the terminal state holds Hr two-entry samples beyond the horizon.
-    plant, H_P = linear_cartpole, 15
-    if kind == "sinusoid":
-        reference = LinearReference.sinusoid(0.8, plant.dt, 0.6, cart_position_map(4, 2))
+    plant, reference, H_P = linear_cartpole, both_references, 15
     sys = plant.linearize()
     tail = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H_P)
     lq = design_lq_tracker(sys, Hr, Q=Q, R=1e-2, reference=reference, horizon=H + H_P, u_max=plant.u_max)
