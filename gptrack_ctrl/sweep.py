@@ -159,6 +159,37 @@ def _call(fn: Callable[..., Any], task: Mapping[str, Any]) -> Any:
     return fn(**task)
 
 
+def _as_completed(fn: Callable[..., Any], tasks: list[dict], executor: cf.Executor,
+                  index: dict[cf.Future, int]) -> Iterator[tuple[int, cf.Future]]:
+    """Submit the tasks and yield ``(task index, future)`` as they complete; ``index`` holds every future submitted.
+
+    A local process pool gets at most one task per worker at a time, the next one as soon as one completes. A
+    backlog queued in a :class:`~concurrent.futures.ProcessPoolExecutor` with ``max_tasks_per_child > 1``
+    deadlocks on CPython from 3.11 until the fix of gh-115634 (in 3.13 and later only): a worker
+    that retires is never replaced. A Dask cluster
+    gets every task at once and schedules them itself.
+    """
+    limit = executor._max_workers if isinstance(executor, cf.ProcessPoolExecutor) else len(tasks)
+    queue = iter(enumerate(tasks))
+    running: set[cf.Future] = set()
+
+    def submit_next() -> None:
+        item = next(queue, None)
+        if item is not None:
+            future = executor.submit(_call, fn, item[1])
+            index[future] = item[0]
+            running.add(future)
+
+    for _ in range(limit):
+        submit_next()
+    while running:
+        done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+        for future in done:
+            running.remove(future)
+            submit_next()
+            yield index[future], future
+
+
 def run_tasks(fn: Callable[..., Any], tasks: Sequence[Mapping[str, Any]], executor: cf.Executor, *,
               progress: bool = True, desc: str = "sweep",
               on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
@@ -199,13 +230,11 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[Mapping[str, Any]], execut
     """
     tasks = [dict(t) for t in tasks]
     results: list[Any] = [None] * len(tasks)
-    pending: list[cf.Future] = []
+    index: dict[cf.Future, int] = {}
     if isinstance(executor, InlineExecutor):  # run one at a time, so the bar and on_result advance
         completed: Iterable[tuple[int, cf.Future]] = ((i, executor.submit(_call, fn, t)) for i, t in enumerate(tasks))
     else:
-        index = {executor.submit(_call, fn, t): i for i, t in enumerate(tasks)}
-        pending = list(index)
-        completed = ((index[f], f) for f in cf.as_completed(index))
+        completed = _as_completed(fn, tasks, executor, index)
     with tqdm(total=len(tasks), desc=desc, disable=not progress) as bar:
         try:
             for i, future in completed:
@@ -217,7 +246,7 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[Mapping[str, Any]], execut
                     on_result(i, results[i])
                 bar.update()
         except BaseException:
-            for future in pending:
+            for future in index:
                 future.cancel()
             raise
     return results

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -112,3 +113,19 @@ def test_bad_jobs():
     with pytest.raises(ValueError, match="jobs"):
         with make_executor(jobs=0):
             pass
+
+
+@pytest.mark.skipif(sys.version_info < (3, 11), reason="max_tasks_per_child needs Python 3.11")
+def test_retiring_workers_do_not_deadlock_a_long_sweep():
+    # more tasks than jobs * max_tasks_per_child (> 1): a queued backlog deadlocks CPython's pool (gh-115634)
+    outcome: dict = {}
+
+    def sweep() -> None:
+        with make_executor(jobs=2, max_tasks_per_child=2) as ex:
+            outcome["pids"] = run_tasks(worker_pid, [{"k": k} for k in range(9)], ex, progress=False)
+
+    thread = threading.Thread(target=sweep, daemon=True)
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive(), "the sweep hung after the first workers retired"
+    assert len(outcome["pids"]) == 9 and len(set(outcome["pids"])) >= 5  # 9 tasks, at most 2 per worker
