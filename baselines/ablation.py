@@ -48,6 +48,10 @@ VARIANTS: dict[str, dict] = {
     "clipped quadratic policy": {"policy": "saturated-quadratic"},
     "clipped, horizon 6 s": {"policy": "saturated", "horizon": 6.0},
     "clipped, model-LQ starts": {"policy": "saturated", "model_lq_R": [1e-3, 3e-3, 1e-2]},
+    "clipped, spread 0.5": {"policy": "saturated", "train_spread": 0.5},
+    "clipped, spread 0.7": {"policy": "saturated", "train_spread": 0.7},
+    "clipped, robust gain ±20 %, spread 0.5": {"policy": "saturated", "robust_pairs": 2, "robust_mode": "gain",
+                                               "robust_std": 0.2, "train_spread": 0.5},
 }
 
 
