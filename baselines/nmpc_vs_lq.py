@@ -11,6 +11,7 @@ stationary law (large initial steps, ``eval_seed + 2``), on the same references,
 Writes ``OUT/nmpc_vs_lq.md`` (printed) and ``OUT/nmpc_vs_lq.json``.
 
     python baselines/nmpc_vs_lq.py                              # Hr = 3, both NMPC costs, 20 references of 30 s
+    python baselines/nmpc_vs_lq.py --costs quadratic --terminal   # + the LQ inf value as terminal cost
     python baselines/nmpc_vs_lq.py --costs quadratic --n-eval 2 --seconds 3 --out /tmp/nmpc   # smoke test
 """
 
@@ -59,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each reference in s (30)")
     ap.add_argument("--eval-seed", type=int, default=12345, help="Figure 7's evaluation seed (12345)")
+    ap.add_argument("--terminal", action="store_true",
+                    help="add the quadratic NMPC with the infinite-horizon LQ value as terminal cost")
     ap.add_argument("--out", default="results/nmpc_vs_lq", help="output folder (results/nmpc_vs_lq)")
     args = ap.parse_args(argv)
 
@@ -75,6 +78,12 @@ def main(argv: list[str] | None = None) -> int:
             name = f"NMPC {cost}" + ("" if scale == 1.0 else f", {scale:g} R")
             controllers[name] = design_nmpc_tracker(plant, args.Hr, Q=Q, R=scale * args.R, reference=reference,
                                                     horizon=args.horizon, cost=cost, substeps=args.substeps)
+    if args.terminal:
+        lq_inf = design_lq_tracker(plant.linearize(), args.Hr, Q=Q, R=args.R, reference=reference, horizon=None,
+                                   u_max=plant.u_max)
+        controllers["NMPC quadratic, LQ inf terminal"] = design_nmpc_tracker(
+            plant, args.Hr, Q=Q, R=args.R, reference=reference, horizon=args.horizon, substeps=args.substeps,
+            terminal=lq_inf)
     t0 = time.perf_counter()
     with threadpool_limits(1), warnings.catch_warnings():
         warnings.simplefilter("ignore", NMPCSolverWarning)  # counted on each tracker and reported below
