@@ -22,15 +22,18 @@ cost for a margin to falling.
     python baselines/policy_ceiling.py                       # Hr 1..7, linear policy
     python baselines/policy_ceiling.py --Hr 1 3 6 --policies linear quadratic
     python baselines/policy_ceiling.py --Hr 1 3 5 --n-train 80 --maxiter 150   # more training references
+    python baselines/policy_ceiling.py --Hr 1 6 --policies saturated --n-train-steps 20   # and large steps
     python baselines/policy_ceiling.py --Hr 1 3 5 --angle-weight 5 --angle-margin 0.6   # fall-aware search
     python baselines/policy_ceiling.py --Hr 1 --n-train 2 --train-seconds 3 --seconds 3 --n-eval 2 --out /tmp/c
 
 It uses the Figure 7 protocol (cart-pole, first-order reference from rest, 20 evaluation references of 30 s
 drawn with ``--eval-seed + 1``); the LQ R is tuned as in ``figure7.py`` (references of ``--eval-seed``), and
 the search trains on those same tuning references (and, with more than ``--n-eval`` of them, on further ones
-drawn the same way), never on the evaluation ones. Each finished run is appended to ``OUT/records.jsonl`` and
-skipped when run again with the same settings; ``OUT/policy_ceiling_<n-train>.md`` tabulates every run with
-the settings of the last call.
+drawn the same way), never on the evaluation ones. ``--n-train-steps K`` adds K training rollouts whose first
+reference sample is drawn from the stationary law (large initial steps, seed ``--eval-seed + 3``), so that
+the search is also scored on the large-steps table's kind of reference. Each finished run is appended to
+``OUT/records.jsonl`` and skipped when run again with the same settings; ``OUT/policy_ceiling_<n-train>.md``
+tabulates every run with the settings of the last call.
 """
 
 from __future__ import annotations
@@ -218,6 +221,9 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
               "saturated": SaturatedLinearPolicy.from_lq(lq).params}[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
+    if args.n_train_steps:  # large initial steps too, from a seed the evaluations do not use
+        rollouts += draw_rollouts(plant, reference.stationary(), args.n_train_steps, T_train, Hr,
+                                  np.random.default_rng(args.eval_seed + 3), Hr_max=args.Hr_max)
     f, _ = rollout_objective(plant, reference.S, kind, Hr, rollouts, args.angle_margin, args.angle_weight)
     calls = []
 
@@ -249,13 +255,14 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
 
 def settings(args: argparse.Namespace) -> dict[str, Any]:
     """The settings that make a run: a record with other settings is not reused."""
-    return {"n_train": args.n_train, "train_seconds": args.train_seconds, "maxiter": args.maxiter,
+    return {"n_train": args.n_train, "n_train_steps": args.n_train_steps, "train_seconds": args.train_seconds,
+            "maxiter": args.maxiter,
             "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "Hr_max": args.Hr_max,
             "angle_weight": args.angle_weight, "angle_margin": args.angle_margin if args.angle_weight else None}
 
 
 # Settings added after the first runs, with the value those runs had.
-_EARLIER = {"angle_weight": 0.0, "angle_margin": None}
+_EARLIER = {"angle_weight": 0.0, "angle_margin": None, "n_train_steps": 0}
 
 
 def same_settings(record: dict[str, Any], mine: dict[str, Any]) -> bool:
@@ -266,7 +273,8 @@ def same_settings(record: dict[str, Any], mine: dict[str, Any]) -> bool:
 def table_name(args: argparse.Namespace) -> str:
     """File name of the table of the runs made with these settings."""
     penalty = f"_angle{args.angle_weight:g}at{args.angle_margin:g}" if args.angle_weight else ""
-    return f"policy_ceiling_{args.n_train}{penalty}.md"
+    steps = f"_steps{args.n_train_steps}" if args.n_train_steps else ""
+    return f"policy_ceiling_{args.n_train}{steps}{penalty}.md"
 
 
 def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list[float]]) -> str:
@@ -283,7 +291,8 @@ def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list
                     f"{r['ceiling_mean']:.4f} ({r['ceiling_falls']}) | {r['ceiling_mean'] / r['lq_mean']:.3f} | "
                     f"{ce[ok].mean() / lq[ok].mean():.3f} | "
                     f"{'-' if learned is None else f'{np.median(learned):.3f}'} | "
-                    f"{r['stationary_lq_falls']}, {r['stationary_ceiling_falls']} | {r['n_train']} | "
+                    f"{r['stationary_lq_falls']}, {r['stationary_ceiling_falls']} | {r['n_train']}"
+                    f"{' + ' + str(r['n_train_steps']) + ' steps' if r.get('n_train_steps') else ''} | "
                     f"{'iteration limit' if r['iterations'] >= r['maxiter'] else 'convergence'} |")
     return "\n".join(rows)
 
@@ -306,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic", "saturated"],
                     help="policy classes searched (linear; saturated: clipped at u_max, starts at the LQ law itself)")
     ap.add_argument("--n-train", type=int, default=20, help="training rollouts (20: the LQ tuning references)")
+    ap.add_argument("--n-train-steps", type=int, default=0,
+                    help="further training rollouts with large initial steps (r_0 from the stationary law; 0)")
     ap.add_argument("--train-seconds", type=float, default=30.0, help="length of each training rollout (30 s)")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference (30 s)")
