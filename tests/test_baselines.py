@@ -127,6 +127,10 @@ def test_policy_ceiling_runs_end_to_end_at_a_tiny_size_and_reuses_finished_runs(
     assert ceiling.main(argv + ["--angle-weight", "1"]) == 0  # the near-fall penalty is a setting too
     assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 3
     assert "| 1 | linear |" in (tmp_path / "policy_ceiling_2_angle1at0.6.md").read_text()
+    assert ceiling.main(argv + ["--n-train-steps", "1"]) == 0  # so are the large-step training rollouts
+    record = json.loads((tmp_path / "records.jsonl").read_text().splitlines()[-1])
+    assert record["n_train_steps"] == 1
+    assert "| 2 + 1 steps |" in (tmp_path / "policy_ceiling_2_steps1.md").read_text()
 
 
 def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(ceiling):
