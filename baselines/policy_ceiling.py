@@ -33,7 +33,8 @@ drawn the same way), never on the evaluation ones. ``--n-train-steps K`` adds K 
 reference sample is drawn from the stationary law (large initial steps, seed ``--eval-seed + 3``), so that
 the search is also scored on the large-steps table's kind of reference. Each finished run is appended to
 ``OUT/records.jsonl`` and skipped when run again with the same settings; ``OUT/policy_ceiling_<n-train>.md``
-tabulates every run with the settings of the last call.
+(with ``_steps<K>`` and ``_angle<W>at<margin>`` when those are set) tabulates every run with the settings of
+the last call.
 """
 
 from __future__ import annotations
@@ -332,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.angle_weight < 0 or (args.angle_weight > 0 and not 0 < args.angle_margin < np.pi / 2):
         ap.error("need --angle-weight >= 0 and --angle-margin in (0, pi/2)")
+    if args.n_train_steps < 0:
+        ap.error("need --n-train-steps >= 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records_path = out / "records.jsonl"

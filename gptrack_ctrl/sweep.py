@@ -161,32 +161,60 @@ def _call(fn: Callable[..., Any], task: Mapping[str, Any]) -> Any:
 
 def _as_completed(fn: Callable[..., Any], tasks: list[dict], executor: cf.Executor,
                   index: dict[cf.Future, int]) -> Iterator[tuple[int, cf.Future]]:
-    """Submit the tasks and yield ``(task index, future)`` as they complete; ``index`` holds every future submitted.
+    """Submit the tasks and yield ``(task index, future)`` as they complete.
 
-    A local process pool gets at most one task per worker at a time, the next one as soon as one completes. A
-    backlog queued in a :class:`~concurrent.futures.ProcessPoolExecutor` with ``max_tasks_per_child > 1``
-    deadlocks on CPython from 3.11 until the fix of gh-115634 (in 3.13 and later only): a worker
-    that retires is never replaced. A Dask cluster
-    gets every task at once and schedules them itself.
+    Parameters
+    ----------
+    fn : callable
+        The work unit.
+    tasks : list of dict
+        Its keyword arguments, one dict per call.
+    executor : concurrent.futures.Executor
+        Any executor but :class:`InlineExecutor`.
+    index : dict
+        Filled with ``future -> task index`` for every task submitted (the caller cancels them on error).
+
+    Yields
+    ------
+    (int, concurrent.futures.Future)
+        In completion order. A task that could not be submitted (a broken pool) comes as a failed future.
+
+    Notes
+    -----
+    A process pool gets at most one task per worker at a time, and the next one only after a task has
+    succeeded: a pool with ``max_tasks_per_child > 1`` and a backlog of queued tasks can stop replacing the
+    workers that retire (seen on CPython 3.11) and then waits forever. Other executors, such as a Dask
+    cluster's, get every task at once and schedule them themselves.
     """
-    limit = executor._max_workers if isinstance(executor, cf.ProcessPoolExecutor) else len(tasks)
+    if not isinstance(executor, cf.ProcessPoolExecutor):
+        for i, t in enumerate(tasks):
+            index[executor.submit(_call, fn, t)] = i
+        for future in cf.as_completed(index):
+            yield index[future], future
+        return
     queue = iter(enumerate(tasks))
     running: set[cf.Future] = set()
 
     def submit_next() -> None:
         item = next(queue, None)
-        if item is not None:
+        if item is None:
+            return
+        try:
             future = executor.submit(_call, fn, item[1])
-            index[future] = item[0]
-            running.add(future)
+        except cf.BrokenExecutor as exc:  # a worker died: report it as this task's failure
+            future = cf.Future()
+            future.set_exception(exc)
+        index[future] = item[0]
+        running.add(future)
 
-    for _ in range(limit):
+    for _ in range(executor._max_workers):
         submit_next()
     while running:
         done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
         for future in done:
             running.remove(future)
-            submit_next()
+            if not future.cancelled() and future.exception() is None:
+                submit_next()
             yield index[future], future
 
 

@@ -128,8 +128,9 @@ def test_policy_ceiling_runs_end_to_end_at_a_tiny_size_and_reuses_finished_runs(
     assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 3
     assert "| 1 | linear |" in (tmp_path / "policy_ceiling_2_angle1at0.6.md").read_text()
     assert ceiling.main(argv + ["--n-train-steps", "1"]) == 0  # so are the large-step training rollouts
-    record = json.loads((tmp_path / "records.jsonl").read_text().splitlines()[-1])
-    assert record["n_train_steps"] == 1
+    first, record = (json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()[::3])
+    assert record["n_train_steps"] == 1 and first["n_train"] == record["n_train"] == 2
+    assert record["train_cost_lq"] != first["train_cost_lq"]  # the same LQ start, scored on one more rollout
     assert "| 2 + 1 steps |" in (tmp_path / "policy_ceiling_2_steps1.md").read_text()
 
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
@@ -28,6 +28,13 @@ def lq_gain(Hr: int, R: float) -> np.ndarray:
 def worker_pid(k: int) -> int:
     """Module-level work unit: the id of the process that ran task ``k``."""
     return os.getpid()
+
+
+def exit_if_one(k: int) -> int:
+    """Module-level work unit whose task 1 kills its worker process."""
+    if k == 1:
+        os._exit(1)
+    return k
 
 
 def fail_if_negative(x: int) -> int:
@@ -115,17 +122,29 @@ def test_bad_jobs():
             pass
 
 
+_LONG_SWEEP = """
+import os
+from gptrack_ctrl.sweep import make_executor, run_tasks
+with make_executor(jobs=2, max_tasks_per_child=2) as ex:
+    pids = run_tasks(os.getpid, [{}] * 9, ex, progress=False)
+print(len(pids), len(set(pids)))
+"""
+
+
 @pytest.mark.skipif(sys.version_info < (3, 11), reason="max_tasks_per_child needs Python 3.11")
 def test_retiring_workers_do_not_deadlock_a_long_sweep():
-    # more tasks than jobs * max_tasks_per_child (> 1): a queued backlog deadlocks CPython's pool (gh-115634)
-    outcome: dict = {}
+    # more tasks than jobs * max_tasks_per_child (> 1): with a queued backlog the pool can stop replacing the
+    # workers that retire, and then waits forever (run in a subprocess, so that a hang is a timeout, not a hung
+    # test session)
+    try:
+        out = subprocess.run([sys.executable, "-c", _LONG_SWEEP], capture_output=True, text=True, timeout=120,
+                             check=True).stdout.split()
+    except subprocess.TimeoutExpired:
+        pytest.fail("the sweep hung after the first workers retired")
+    assert int(out[0]) == 9 and int(out[1]) >= 5  # 9 tasks, at most 2 per worker
 
-    def sweep() -> None:
-        with make_executor(jobs=2, max_tasks_per_child=2) as ex:
-            outcome["pids"] = run_tasks(worker_pid, [{"k": k} for k in range(9)], ex, progress=False)
 
-    thread = threading.Thread(target=sweep, daemon=True)
-    thread.start()
-    thread.join(timeout=120)
-    assert not thread.is_alive(), "the sweep hung after the first workers retired"
-    assert len(outcome["pids"]) == 9 and len(set(outcome["pids"])) >= 5  # 9 tasks, at most 2 per worker
+def test_a_worker_that_dies_is_a_task_error():
+    with pytest.raises(TaskError, match="BrokenProcessPool|terminated abruptly"):
+        with make_executor(jobs=2) as ex:
+            run_tasks(exit_if_one, [{"k": k} for k in range(5)], ex, progress=False)
