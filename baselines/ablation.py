@@ -52,6 +52,8 @@ VARIANTS: dict[str, dict] = {
     "clipped, spread 0.7": {"policy": "saturated", "train_spread": 0.7},
     "clipped, robust gain ±20 %, spread 0.5": {"policy": "saturated", "robust_pairs": 2, "robust_mode": "gain",
                                                "robust_std": 0.2, "train_spread": 0.5},
+    "clipped, cost width 0.35": {"policy": "saturated", "sigma_c": 0.35},
+    "clipped, cost width 0.18": {"policy": "saturated", "sigma_c": 0.18},
 }
 
 
