@@ -48,7 +48,8 @@ _QUADRATIC = {cls.kind: cls for cls in (QuadraticPolicy, SaturatedQuadraticPolic
 #: out) and the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1},
+    CartPole: {"horizon": 3.0, "policy": "saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
+               "model_lq_R": (1e-3, 3e-3, 1e-2)},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -215,10 +216,13 @@ class SelfTuningRegulator:
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.
-    model_lq_R : sequence of float
+    model_lq_R : sequence of float, optional
         Input weights of extra policy-search starts: LQ trackers designed on the GP model's own linearisation
-        (:meth:`model_lq_policies`); the best by expected cost is searched from beside the current policy.
-        Empty (default): none.
+        (:meth:`model_lq_policies`); the best by expected cost is searched from beside the current policy, and
+        the lower of the two results is kept. By default the plant's: ``(1e-3, 3e-3, 1e-2)`` on the cart-pole,
+        where they rescue a search that starts in a region where the expected cost is flat and saturated
+        (predicted near 0.8 in every iteration, the pole dropped every time), and change nothing otherwise;
+        none on other plants. Empty: none.
     robust_pairs : int
         Perturbation-robust policy search: the objective is the mean expected cost over the nominal parameters
         and ``2 * robust_pairs`` multiplicative perturbations ``theta * (1 + eps)`` and ``theta * (1 - eps)``
@@ -266,7 +270,7 @@ class SelfTuningRegulator:
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0,
-                 state_inputs: Any = "auto", model_lq_R: Any = (), robust_pairs: int = 0,
+                 state_inputs: Any = "auto", model_lq_R: Any = None, robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -319,7 +323,8 @@ class SelfTuningRegulator:
                 raise ValueError(f"state_inputs must be 'auto', None or state indices, got {state_inputs!r}")
             state_inputs = paper.get("state_inputs")
         self.state_inputs = state_inputs
-        self.model_lq_R = np.asarray(model_lq_R if model_lq_R is not None else [], dtype=float).ravel()
+        model_lq_R = paper.get("model_lq_R", ()) if model_lq_R is None else model_lq_R
+        self.model_lq_R = np.asarray(model_lq_R, dtype=float).ravel()
         if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
             raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
         self.robust_pairs = positive_int("robust_pairs", robust_pairs, minimum=0)
