@@ -166,6 +166,10 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     np.testing.assert_allclose(policy.K * plant.u_max, -expected.K)
     with pytest.raises(ValueError, match="model_lq_R"):
         SelfTuningRegulator(plant, ref, 1, model_lq_R=[-1.0])
+    np.testing.assert_array_equal(SelfTuningRegulator(plant, ref, 1).model_lq_R, [1e-3, 3e-3, 1e-2])  # cart-pole
+    assert SelfTuningRegulator(plant, ref, 1, model_lq_R=()).model_lq_R.size == 0
+    stc.model_lq_R = np.array([1e-3, 3e-3, 1e-2])
+    assert len(stc.model_lq_policies()) == 3
 
 
 def test_default_cartpole_policy_is_the_clipped_law_that_holds_the_model_lq_tracker(problem, fitted, tmp_path):
