@@ -257,9 +257,9 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
 def settings(args: argparse.Namespace) -> dict[str, Any]:
     """The settings that make a run: a record with other settings is not reused."""
     return {"n_train": args.n_train, "n_train_steps": args.n_train_steps, "train_seconds": args.train_seconds,
-            "maxiter": args.maxiter,
-            "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "Hr_max": args.Hr_max,
-            "angle_weight": args.angle_weight, "angle_margin": args.angle_margin if args.angle_weight else None}
+            "maxiter": args.maxiter, "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed,
+            "Hr_max": args.Hr_max, "angle_weight": args.angle_weight,
+            "angle_margin": args.angle_margin if args.angle_weight else None}
 
 
 # Settings added after the first runs, with the value those runs had.
