@@ -24,8 +24,9 @@ from figure7 import MAX_TASKS_PER_CHILD, _key, build_tasks, load_records, run_re
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
 #: one change each from the sine linear policy (the learner's cart-pole default until the clipped policy), then
-#: one change each from the clipped one; the robust policy searches also change the training law (they are meant
-#: to make a less conservative law safe), and the final search is added to one of them
+#: one change each from the clipped one (the last two combine a start spread with faster references); the robust
+#: policy searches also change the training law (they are meant to make a less conservative law safe), and the
+#: final search is added to one of them
 VARIANTS: dict[str, dict] = {
     "sine linear (the earlier default)": {"policy": "linear"},
     "one random run": {"initial_episodes": 1},
@@ -54,6 +55,12 @@ VARIANTS: dict[str, dict] = {
                                                "robust_std": 0.2, "train_spread": 0.5},
     "clipped, cost width 0.35": {"policy": "saturated", "sigma_c": 0.35},
     "clipped, cost width 0.18": {"policy": "saturated", "sigma_c": 0.18},
+    "clipped, reference noise x1.25": {"policy": "saturated", "train_noise": 1.25},
+    "clipped, reference noise x1.5": {"policy": "saturated", "train_noise": 1.5},
+    "clipped, reference noise x2": {"policy": "saturated", "train_noise": 2.0},
+    "clipped, spread 0.5, reference noise x2": {"policy": "saturated", "train_spread": 0.5, "train_noise": 2.0},
+    "clipped, spread 0.7, reference noise x1.5": {"policy": "saturated", "train_spread": 0.7,
+                                                  "train_noise": 1.5},
 }
 
 

@@ -213,6 +213,12 @@ class SelfTuningRegulator:
         cost is averaged over both start beliefs). References without a stationary law use their own.
     train_spread : float
         Scale of the standard deviation of the stationary law used for training, ``r_0 ~ N(0, s^2 Sigma)``.
+    train_noise : float
+        Scale of the reference filter's noise input in training: the rollouts track, and the belief
+        propagation predicts, references with ``B_f`` scaled by this factor (faster reference moves than the
+        reference class's for values above 1). ``Sigma`` of ``train_spread`` stays the class's own, so a
+        stationary-start training reference also widens over the rollout, towards ``train_noise^2 Sigma``.
+        No effect on a noise-free filter (``B_f = 0``, the sinusoid). 1 (default): the class's filter.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.
@@ -261,6 +267,11 @@ class SelfTuningRegulator:
         Every interaction with the true plant (the GP's training data).
     model : DynamicsModel
         The last fitted GP dynamics model.
+    train_references : list of LinearReference
+        The laws of the learning rollouts' references (``train_start``, ``train_spread``, ``train_noise``).
+    model_reference : LinearReference
+        The reference filter the belief propagation predicts the preview with: the class's, its noise scaled
+        by ``train_noise``.
     fit_seconds : float
         Wall time of the last :meth:`fit`.
     """
@@ -269,7 +280,7 @@ class SelfTuningRegulator:
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
-                 train_spread: float = 1.0,
+                 train_spread: float = 1.0, train_noise: float = 1.0,
                  state_inputs: Any = "auto", model_lq_R: Any = None, robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
@@ -312,12 +323,17 @@ class SelfTuningRegulator:
             raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
+        if not (np.isfinite(train_noise) and train_noise > 0):
+            raise ValueError(f"train_noise must be positive, got {train_noise}")
+        self.train_noise = float(train_noise)
         stationary = None if reference.stationary_cov() is None else reference.stationary(train_spread)
         if stationary is None:
             train_start = "rest"  # no stationary law: the reference's own initial law is the training law
         self.train_start = train_start
-        self.train_references = {"rest": [reference], "stationary": [stationary],
-                                 "mixture": [reference, stationary]}[train_start]
+        self.train_references = [_with_noise(ref, self.train_noise) for ref in
+                                 {"rest": [reference], "stationary": [stationary],
+                                  "mixture": [reference, stationary]}[train_start]]
+        self.model_reference = self.train_references[0]  # the filter the belief propagation predicts with
         if isinstance(state_inputs, str):
             if state_inputs != "auto":
                 raise ValueError(f"state_inputs must be 'auto', None or state indices, got {state_inputs!r}")
@@ -539,7 +555,7 @@ class SelfTuningRegulator:
             values = []
             for p in candidates:
                 try:
-                    values.append(long_term_cost(p, self.model, self.reference, self.cost, mean0, cov0, self.H))
+                    values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
@@ -547,7 +563,7 @@ class SelfTuningRegulator:
         best, seconds = None, 0.0
         for start in starts:
             try:
-                result = optimize_policy(start, self.model, self.reference, self.cost, mean0, cov0, self.H,
+                result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
                                          maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
                                          perturbations=perturbations, progress=self.progress)
             except FloatingPointError as exc:
@@ -570,6 +586,17 @@ class SelfTuningRegulator:
     def history_dicts(self) -> list[dict[str, Any]]:
         """The history as a list of plain dicts."""
         return [asdict(h) for h in self.history]
+
+
+def _with_noise(reference: LinearReference, scale: float) -> LinearReference:
+    """``reference`` with its filter's noise input ``B_f`` scaled by ``scale`` (its initial law unchanged)."""
+    if scale == 1.0:
+        return reference
+    if reference.invariant_cov is not None and np.any(reference.B_f):
+        raise ValueError("train_noise != 1 needs a filter with a unique stationary law (spectral radius < 1) or "
+                         "B_f = 0: its invariant_cov would no longer be stationary")
+    return LinearReference(reference.A_f, scale * reference.B_f, reference.S, reference.mean0, reference.cov0,
+                           invariant_cov=reference.invariant_cov)
 
 
 def _tip_cost(plant: Plant, C_r: np.ndarray, sigma_c: float) -> TipTrackingCost:

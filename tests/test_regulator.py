@@ -154,6 +154,54 @@ def test_training_law_and_start_belief(problem, fitted):
         SelfTuningRegulator(plant, ref, 1, train_spread=0.0)
 
 
+def test_training_reference_noise_scale(problem):
+    """``train_noise`` scales the filter noise of the training references and of the propagation's preview
+    model, and leaves their initial laws and the reference class alone."""
+    plant, ref = problem
+    default = SelfTuningRegulator(plant, ref, 1, progress=False)
+    assert default.model_reference is default.train_references[0] and default.train_noise == 1.0
+    np.testing.assert_array_equal(default.model_reference.B_f, ref.B_f)
+    stc = SelfTuningRegulator(plant, ref, 3, train_noise=1.5, progress=False)
+    (train,) = stc.train_references
+    assert train.B_f[0, 0] == pytest.approx(1.5 * ref.B_f[0, 0]) and train.A_f[0, 0] == ref.A_f[0, 0]
+    assert train.cov0[0, 0] == pytest.approx(plant.l**2)      # the start spread is the class's stationary law
+    assert stc.model_reference is train and stc.reference is ref
+    np.testing.assert_allclose(stc.model_reference.augment(3).B_r, 1.5 * ref.augment(3).B_r)
+    steps = np.diff(train.sample(20000, np.random.default_rng(0))[:, 0])
+    assert np.std(steps) == pytest.approx(1.5 * ref.B_f[0, 0] * np.sqrt(2 / (1 + ref.A_f[0, 0])), rel=0.03)
+    assert stc.initial_belief()[1][4, 4] == pytest.approx(plant.l**2)
+    mix = SelfTuningRegulator(plant, ref, 1, train_start="mixture", train_noise=1.5, progress=False)
+    assert [r.B_f[0, 0] for r in mix.train_references] == pytest.approx([1.5 * ref.B_f[0, 0]] * 2)
+    with pytest.raises(ValueError, match="train_noise"):
+        SelfTuningRegulator(plant, ref, 1, train_noise=0.0)
+    walk = LinearReference([[1.0]], [[0.1]], cart_position_map(plant.n), cov0=[[0.0]], invariant_cov=None)
+    SelfTuningRegulator(plant, walk, 1, train_noise=1.5)          # no stationary law: trains from its own
+    # a pole on the unit circle and noise on the other mode: invariant, but not once the noise is scaled
+    noisy = LinearReference(np.diag([1.0, 0.5]), [[0.0], [1.0]], cart_position_map(plant.n, 2),
+                            invariant_cov=np.diag([0.5, 4 / 3]))
+    with pytest.raises(ValueError, match="unique stationary law"):
+        SelfTuningRegulator(plant, noisy, 1, train_noise=1.5)
+
+
+def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
+    """The policy search's belief propagation gets ``model_reference`` (the scaled filter), not the class."""
+    import gptrack_ctrl.regulator as regulator
+
+    plant, ref = problem
+    seen = []
+
+    def record(policy, model, reference, *args, **kwargs):
+        seen.append(reference)
+        raise FloatingPointError("stub")
+
+    monkeypatch.setattr(regulator, "optimize_policy", record)
+    stc = SelfTuningRegulator(plant, ref, 2, train_noise=1.5, model_lq_R=(), progress=False)
+    stc._policy = stc._initial_policy(np.random.default_rng(0))
+    with pytest.warns(regulator.PolicyOptimizationWarning):
+        assert stc._improve(*stc.initial_belief(), np.random.default_rng(0)) is None
+    assert seen == [stc.model_reference] and stc.model_reference is not ref
+
+
 def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     plant, ref = problem
     stc = SelfTuningRegulator(plant, ref, 1, policy="linear", model_lq_R=[1e-2], progress=False)
