@@ -151,6 +151,26 @@ class LinearReference:
         return LinearReference(self.A_f, self.B_f, self.S, np.zeros(self.p), scale**2 * cov,
                                invariant_cov=self.invariant_cov)
 
+    def with_noise(self, scale: float) -> LinearReference:
+        """The same filter and initial law with the noise input ``B_f`` scaled by ``scale`` (faster moves for
+        ``scale > 1``).
+
+        Raises
+        ------
+        ValueError
+            If ``scale`` is not positive, or if the filter has an ``invariant_cov`` and noise: scaled, that
+            covariance would no longer be stationary.
+        """
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be positive, got {scale}")
+        if scale == 1.0:
+            return self
+        if self.invariant_cov is not None and np.any(self.B_f):
+            raise ValueError("scaling the noise needs a filter with a unique stationary law (spectral radius < 1) "
+                             "or B_f = 0: its invariant_cov would no longer be stationary")
+        return LinearReference(self.A_f, scale * self.B_f, self.S, self.mean0, self.cov0,
+                               invariant_cov=self.invariant_cov)
+
     @classmethod
     def sinusoid(cls, omega: float, dt: float, amplitude_std: float, S: object,
                  start: str = "zero") -> LinearReference:

@@ -330,7 +330,7 @@ class SelfTuningRegulator:
         if stationary is None:
             train_start = "rest"  # no stationary law: the reference's own initial law is the training law
         self.train_start = train_start
-        self.train_references = [_with_noise(ref, self.train_noise) for ref in
+        self.train_references = [ref.with_noise(self.train_noise) for ref in
                                  {"rest": [reference], "stationary": [stationary],
                                   "mixture": [reference, stationary]}[train_start]]
         self.model_reference = self.train_references[0]  # the filter the belief propagation predicts with
@@ -586,17 +586,6 @@ class SelfTuningRegulator:
     def history_dicts(self) -> list[dict[str, Any]]:
         """The history as a list of plain dicts."""
         return [asdict(h) for h in self.history]
-
-
-def _with_noise(reference: LinearReference, scale: float) -> LinearReference:
-    """``reference`` with its filter's noise input ``B_f`` scaled by ``scale`` (its initial law unchanged)."""
-    if scale == 1.0:
-        return reference
-    if reference.invariant_cov is not None and np.any(reference.B_f):
-        raise ValueError("train_noise != 1 needs a filter with a unique stationary law (spectral radius < 1) or "
-                         "B_f = 0: its invariant_cov would no longer be stationary")
-    return LinearReference(reference.A_f, scale * reference.B_f, reference.S, reference.mean0, reference.cov0,
-                           invariant_cov=reference.invariant_cov)
 
 
 def _tip_cost(plant: Plant, C_r: np.ndarray, sigma_c: float) -> TipTrackingCost:
