@@ -9,7 +9,8 @@ Every controller runs on the same ``--n-eval`` references of ``--seconds`` s; a 
 
 Each (policy, seed) fit is one task of :mod:`gptrack_ctrl.sweep` (``--jobs`` local processes). Outputs in
 ``--out``: ``figure8.json`` (every record), ``figure8.md`` (the tables) and ``figure8.png`` (cart position and
-tip distance against time for the reference, LQ and learned; the learning histories).
+tip distance against time for the reference, LQ and learned; the learning histories). Beside them, LQ trackers
+for every R of the sweep designed on the plant's linearisation and on each fit's GP model (data only).
 
     python baselines/figure8.py                                   # quadratic, seeds 0 1 2, the full protocol
     python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
@@ -75,7 +76,8 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
                                 rng=np.random.default_rng(eval_seed), x0_std=x0_std)
     out = {"kind": "baseline", "best_R": sweep.best_R, "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
            "seconds": time.perf_counter() - t0,
-           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std)}
+           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std),
+           "lq_grid": lq_grid(plant.linearize(), plant, reference, Hr, n_eval, T, eval_seed, x0_std)}
     if nmpc:
         c = plant.tracking_output
         Q = np.outer(c, c)
@@ -99,11 +101,35 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
     plant, reference, Hr = paper_problem("double")
     stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
     stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
-    name = f"learned {policy}"
-    record = _evaluate(name, stc.controller, plant, reference, n_eval, round(seconds / plant.dt), eval_seed, x0_std)
+    name, T = f"learned {policy}", round(seconds / plant.dt)
+    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
-            "n_data": int(stc.history[-1].n_data), **record}
+            "n_data": int(stc.history[-1].n_data), "model_lq": model_lq_task(stc, n_eval, T, eval_seed, x0_std),
+            **record}
+
+
+def lq_grid(sys: Any, plant: Any, reference: Any, Hr: int, n_eval: int, T: int, eval_seed: int,
+            x0_std: float) -> dict[str, list]:
+    """One LQ tracker per weight of ``R_GRID`` designed on the linear model ``sys``, on the common references.
+
+    The LQ baseline's horizon and ``Q = c^T c``; ``sys`` is the plant's linearisation or a learned model's.
+    """
+    c, H = plant.tracking_output, round(LQ_HORIZON_SECONDS / plant.dt)
+    designs = {f"R={R:.3g}": design_lq_tracker(sys, Hr, Q=np.outer(c, c), R=R, reference=reference, horizon=H,
+                                               u_max=plant.u_max) for R in R_GRID}
+    table = evaluate(designs, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1), x0_std=x0_std)
+    return {"R": R_GRID.tolist(), "mean": table.mean.tolist(), "falls": table.falls.tolist()}
+
+
+def model_lq_task(stc: SelfTuningRegulator, n_eval: int, T: int, eval_seed: int, x0_std: float) -> dict[str, list]:
+    """LQ trackers designed on the fitted GP model's own linearisation (the data only, no plant model).
+
+    :func:`lq_grid` on ``stc.model.linearize()``: how far the model alone takes an LQ design, beside the
+    learned policy and the LQ designed on the plant's own linearisation.
+    """
+    return lq_grid(stc.model.linearize(dt=stc.plant.dt), stc.plant, stc.reference, stc.Hr, n_eval, T, eval_seed,
+                   x0_std)
 
 
 def tables(records: list[dict]) -> str:
@@ -125,6 +151,16 @@ def tables(records: list[dict]) -> str:
         rows.append(f"| learned {r['policy']} | {r['seed']} | {r['mean']:.4f} | {r['stderr']:.4f} | "
                     f"{r['falls']}/{len(r['costs'])} | {r['mean'] / lq['mean']:.2f} | {r['fit_seconds']:.0f} | "
                     f"{r['interaction_seconds']:.0f} |")
+    with_model_lq = [r for r in learned if "model_lq" in r]
+    if with_model_lq and "lq_grid" in base:
+        rows += ["", f"{LQ_NAME} trackers designed on a linear model, per R, on the same references: mean cost "
+                 "(falls). The plant's linearisation, and each fit's GP model linearised about upright (data only).",
+                 "", "| designed on | " + " | ".join(f"R = {R:.3g}" for R in base["lq_grid"]["R"]) + " |",
+                 "|---|" + "---|" * len(base["lq_grid"]["R"])]
+        for name, grid in [("the plant", base["lq_grid"])] + [
+                (f"GP model of learned {r['policy']}, seed {r['seed']}", r["model_lq"]) for r in with_model_lq]:
+            rows.append(f"| {name} | " + " | ".join(f"{m:.4f} ({f})" for m, f in zip(grid["mean"], grid["falls"]))
+                        + " |")
     return "\n".join(rows)
 
 
