@@ -109,14 +109,15 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
             **record}
 
 
-def lq_grid(sys: Any, plant: Any, reference: Any, Hr: int, n_eval: int, T: int, eval_seed: int,
+def lq_grid(linear_model: Any, plant: Any, reference: Any, Hr: int, n_eval: int, T: int, eval_seed: int,
             x0_std: float) -> dict[str, list]:
-    """One LQ tracker per weight of ``R_GRID`` designed on the linear model ``sys``, on the common references.
+    """One LQ tracker per weight of ``R_GRID`` designed on ``linear_model``, on the common references.
 
-    The LQ baseline's horizon and ``Q = c^T c``; ``sys`` is the plant's linearisation or a learned model's.
+    The LQ baseline's horizon and ``Q = c^T c``; ``linear_model`` is the plant's linearisation or a learned
+    model's (a discrete ``control.StateSpace``).
     """
     c, H = plant.tracking_output, round(LQ_HORIZON_SECONDS / plant.dt)
-    designs = {f"R={R:.3g}": design_lq_tracker(sys, Hr, Q=np.outer(c, c), R=R, reference=reference, horizon=H,
+    designs = {f"R={R:.3g}": design_lq_tracker(linear_model, Hr, Q=np.outer(c, c), R=R, reference=reference, horizon=H,
                                                u_max=plant.u_max) for R in R_GRID}
     table = evaluate(designs, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1), x0_std=x0_std)
     return {"R": R_GRID.tolist(), "mean": table.mean.tolist(), "falls": table.falls.tolist()}
