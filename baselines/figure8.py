@@ -105,7 +105,8 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
     record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
-            "n_data": int(stc.history[-1].n_data), "model_lq": model_lq_task(stc, n_eval, T, eval_seed, x0_std),
+            "n_data": int(stc.history[-1].n_data),
+            "model_lq": lq_grid(stc.model.linearize(dt=plant.dt), plant, reference, Hr, n_eval, T, eval_seed, x0_std),
             **record}
 
 
@@ -113,24 +114,13 @@ def lq_grid(linear_model: Any, plant: Any, reference: Any, Hr: int, n_eval: int,
             x0_std: float) -> dict[str, list]:
     """One LQ tracker per weight of ``R_GRID`` designed on ``linear_model``, on the common references.
 
-    The LQ baseline's horizon and ``Q = c^T c``; ``linear_model`` is the plant's linearisation or a learned
-    model's (a discrete ``control.StateSpace``).
+    :func:`tune_lq_tracker`'s sweep (the LQ baseline's horizon, ``Q = c^T c``) on the evaluation references;
+    ``linear_model`` is the plant's linearisation or a learned model's (a discrete ``control.StateSpace``).
     """
-    c, H = plant.tracking_output, round(LQ_HORIZON_SECONDS / plant.dt)
-    designs = {f"R={R:.3g}": design_lq_tracker(linear_model, Hr, Q=np.outer(c, c), R=R, reference=reference, horizon=H,
-                                               u_max=plant.u_max) for R in R_GRID}
-    table = evaluate(designs, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1), x0_std=x0_std)
-    return {"R": R_GRID.tolist(), "mean": table.mean.tolist(), "falls": table.falls.tolist()}
-
-
-def model_lq_task(stc: SelfTuningRegulator, n_eval: int, T: int, eval_seed: int, x0_std: float) -> dict[str, list]:
-    """LQ trackers designed on the fitted GP model's own linearisation (the data only, no plant model).
-
-    :func:`lq_grid` on ``stc.model.linearize()``: how far the model alone takes an LQ design, beside the
-    learned policy and the LQ designed on the plant's own linearisation.
-    """
-    return lq_grid(stc.model.linearize(dt=stc.plant.dt), stc.plant, stc.reference, stc.Hr, n_eval, T, eval_seed,
-                   x0_std)
+    _, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=R_GRID, horizon=round(LQ_HORIZON_SECONDS / plant.dt),
+                               n_trajectories=n_eval, T=T, rng=np.random.default_rng(eval_seed + 1), x0_std=x0_std,
+                               model=linear_model)
+    return {"R": sweep.R.tolist(), "mean": sweep.mean.tolist(), "falls": sweep.table.falls[:-1].tolist()}
 
 
 def tables(records: list[dict]) -> str:

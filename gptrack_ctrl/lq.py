@@ -633,10 +633,10 @@ class LQSweep:
 def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: object = None, *,
                     horizon: int | None = None, n_trajectories: int = 20, T: int | None = None,
                     rng: np.random.Generator, pad_Hr: int | None = None, x0_std: float = 0.1,
-                    progress: bool = False) -> tuple[LQTracker, LQSweep]:
+                    progress: bool = False, model: control.StateSpace | None = None) -> tuple[LQTracker, LQSweep]:
     r"""The paper's "best LQ controller": sweep the input weight and keep the best on the true plant.
 
-    For every ``R`` in ``R_grid`` an LQ tracker is designed on ``plant.linearize()`` with
+    For every ``R`` in ``R_grid`` an LQ tracker is designed on ``plant.linearize()`` (or ``model``) with
     :math:`Q = c^T c` (``c = plant.tracking_output``) and ``u_max = plant.u_max``; all are evaluated with
     :func:`gptrack_ctrl.simulate.evaluate` on the *same* sampled references, initial states and noise (the
     default saturating tip cost, ``sigma_c = 0.25``), and the lowest mean average stage cost wins. The
@@ -670,6 +670,9 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
         that wins from 0.01 rad).
     progress : bool
         Show a progress bar over the references.
+    model : control.StateSpace, optional
+        Discrete linear model to design on in place of ``plant.linearize()``, for example a learned
+        ``DynamicsModel.linearize()``; the trackers are still evaluated on ``plant``.
 
     Returns
     -------
@@ -687,7 +690,7 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     Hr = positive_int("Hr", Hr)
     rng = check_rng("rng", rng)
     T = round(30.0 / plant.dt) if T is None else positive_int("T", T)
-    sys = plant.linearize()
+    sys = plant.linearize() if model is None else model
     c = np.asarray(plant.tracking_output, dtype=float)
     Q = np.outer(c, c)
     trackers = [design_lq_tracker(sys, Hr, Q=Q, R=r, reference=reference, horizon=horizon, u_max=plant.u_max)

@@ -519,3 +519,22 @@ def test_tune_scores_each_weight_from_the_initial_spread_it_is_given(cartpole, f
     _, wide = tune_lq_tracker(cartpole, first_order, 1, grid, horizon=20, n_trajectories=2, T=40,
                               rng=np.random.default_rng(4))
     assert not np.allclose(wide.mean, sweep.mean)
+
+
+def test_tune_designs_on_the_model_it_is_given_and_scores_on_the_plant(cartpole, first_order):
+    """``model=``: every tracker is the design on that linear model; the costs are still the plant's."""
+    from gptrack_ctrl.simulate import evaluate
+
+    model = CartPole(l=0.7).linearize()
+    grid = [1e-2, 1e-1]
+    _, sweep = tune_lq_tracker(cartpole, first_order, 1, grid, horizon=20, n_trajectories=2, T=40,
+                               rng=np.random.default_rng(4), model=model)
+    c = cartpole.tracking_output
+    for R, tracker in zip(grid, sweep.trackers):
+        expected = design_lq_tracker(model, 1, Q=np.outer(c, c), R=R, reference=first_order, horizon=20)
+        np.testing.assert_allclose(tracker.K, expected.K, rtol=1e-12)
+    table = evaluate(dict(zip(["a", "b"], sweep.trackers)), cartpole, first_order, 2, 40, np.random.default_rng(4))
+    np.testing.assert_allclose(sweep.mean, table.mean, rtol=1e-12)
+    _, own = tune_lq_tracker(cartpole, first_order, 1, grid, horizon=20, n_trajectories=2, T=40,
+                             rng=np.random.default_rng(4))
+    assert not np.allclose(own.trackers[0].K, sweep.trackers[0].K)
