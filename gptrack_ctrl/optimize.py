@@ -50,7 +50,8 @@ class OptimizationResult:
 def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
-                    perturbations: object = None, progress: bool = False) -> OptimizationResult:
+                    perturbations: object = None, obs_noise_var: object = None,
+                    progress: bool = False) -> OptimizationResult:
     """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
 
     With ``perturbations`` ``eps`` [P, n_params] the objective is the perturbation-robust cost
@@ -80,6 +81,8 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
     perturbations : array_like [P, n_params], optional
         Relative parameter perturbations of the robust objective; ``None`` (default): the nominal cost only.
         ``value`` and ``initial_value`` of the result are then robust costs.
+    obs_noise_var : float or array_like [n], optional
+        Noise variance on the state the policy sees (see :func:`~gptrack_ctrl.propagate.long_term_cost`).
     progress : bool
         Show a progress bar over function evaluations.
 
@@ -116,7 +119,7 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
         values, grads = [], []
         for scale in scales:
             out = long_term_cost(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
-                                 grad=grad)
+                                 grad=grad, obs_noise_var=obs_noise_var)
             values.append(out[0] if grad else out)
             if grad:
                 grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)

@@ -3,7 +3,12 @@ r"""Belief propagation over the augmented state and the H-step expected cost wit
 One step maps :math:`p(x^{tr}_k) = N(\mu, \Sigma)`, :math:`x^{tr} = [x; x^r]`, to :math:`p(x^{tr}_{k+1})`
 (Hall et al. 2011, Sec. III-B):
 
-1. policy moments: :math:`p(u_k)` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`;
+1. policy moments: :math:`p(u_k)` and :math:`\operatorname{cov}(x^{tr}_k, u_k)`; when the policy sees a noisy
+   state, :math:`u_k = \pi(x^{tr}_k + v_k)` with :math:`v_k \sim N(0, \operatorname{diag}(\sigma_v^2))` on the
+   plant states (pilco-matlab's propagation, with the GP noise variances as :math:`\sigma_v^2`), the moments
+   are taken at :math:`\Sigma_v = \Sigma + \operatorname{diag}(\sigma_v^2, 0)` and
+   :math:`\operatorname{cov}(x^{tr}, u) = \Sigma \Sigma_v^{-1} \operatorname{cov}(x^{tr} + v, u)`, exact for any
+   policy because :math:`E[x^{tr} \mid x^{tr} + v]` is linear;
 2. GP moment matching at the Gaussian input :math:`z = P (x_k, u_k)` (``P`` selects the states the GP
    sees): :math:`\Delta_k = x_{k+1} - x_k` with
    :math:`V = \operatorname{cov}((x, u))^{-1} \operatorname{cov}((x, u), \Delta) = P^T V_z`, since
@@ -39,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._checks import as_psd, as_vector, positive_int
+from ._checks import as_nonnegative, as_psd, as_vector, positive_int
 from ._numpy_api import float64
 from .costs import SaturatingCost, StageCost
 from .gaussian import conditional_cross_cov, joint, linear_predict, symmetrize
@@ -57,12 +62,30 @@ class Belief(NamedTuple):
 
 
 class Problem(NamedTuple):
-    """The non-differentiated data of one propagation: GP factors, GP input map and the preview model."""
+    """The non-differentiated data of one propagation: GP factors, GP input map, the preview model and the
+    variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state)."""
 
     factors: GPFactors
     P: jax.Array
     A_r: jax.Array
     B_r: jax.Array
+    obs_var: jax.Array | None = None
+
+
+def noisy_policy_moments(policy: Policy, mean: jax.Array, cov: jax.Array,
+                         obs_var: jax.Array | None) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pure ``(M, S, C = cov(x_tr, u))`` of ``u = policy(x_tr + v)``, ``v ~ N(0, diag(obs_var))`` independent of
+    ``x_tr ~ N(mean, cov)``; ``obs_var=None`` is the noise-free ``policy.jax_moments``.
+
+    ``C = cov C_v^{-1} cov(x_tr + v, u)`` with ``C_v = cov + diag(obs_var)``. A tiny jitter keeps the solve
+    defined when ``C_v`` is singular (a deterministic preview component), whose covariance with ``u`` is then 0.
+    """
+    if obs_var is None:
+        return policy.jax_moments(mean, cov)
+    cov_v = cov + jnp.diag(obs_var)
+    M, S, C_v = policy.jax_moments(mean, cov_v)
+    jitter = 1e-12 * (jnp.trace(cov_v) / cov_v.shape[0] + 1.0)
+    return M, S, cov @ jnp.linalg.solve(cov_v + jitter * jnp.eye(cov_v.shape[0]), C_v)
 
 
 def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: jax.Array | None = None) -> Belief:
@@ -87,7 +110,7 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
     """
     mu, Sigma = belief
     n = problem.factors.noise_var.shape[0]
-    Mu, Su, Cu = policy.jax_moments(mu, Sigma)                          # u moments, C = cov(x_tr, u)
+    Mu, Su, Cu = noisy_policy_moments(policy, mu, Sigma, problem.obs_var)  # u moments, C = cov(x_tr, u)
     # joint of the GP input (x, u) and its covariance with the whole augmented state
     cov_tr_in = jnp.concatenate([Sigma[:, :n], Cu], axis=1)             # cov(x_tr, (x, u))   [q, D]
     m_in = jnp.concatenate([mu[:n], Mu])
@@ -133,11 +156,13 @@ _value_and_grad = jax.jit(jax.value_and_grad(_total), static_argnums=4)
 _trajectory = jax.jit(_rollout, static_argnums=4)
 
 
-def _problem(model: Any, reference: LinearReference, Hr: int) -> Problem:
+def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None) -> Problem:
     gp: GPModel = getattr(model, "gp", model)
     P = model.input_map if hasattr(model, "input_map") else np.eye(gp.D)
     A_r, B_r, _ = reference.augment(Hr)
-    return Problem(gp.factors, jnp.asarray(P), jnp.asarray(A_r), jnp.asarray(B_r))
+    obs_var = None if obs_noise_var is None else \
+        jnp.asarray(np.concatenate([as_nonnegative("obs_noise_var", obs_noise_var, gp.E), np.zeros(A_r.shape[0])]))
+    return Problem(gp.factors, jnp.asarray(P), jnp.asarray(A_r), jnp.asarray(B_r), obs_var)
 
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
@@ -180,7 +205,8 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
 
 
 def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
-                   mean0: object, cov0: object, H: int, grad: bool = False) -> float | tuple[float, np.ndarray]:
+                   mean0: object, cov0: object, H: int, grad: bool = False, *,
+                   obs_noise_var: object = None) -> float | tuple[float, np.ndarray]:
     r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)]` of a policy under the GP model.
 
     Parameters
@@ -201,14 +227,18 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
         Prediction horizon in steps.
     grad : bool
         Also return the exact gradient with respect to ``policy.params``.
+    obs_noise_var : float or array_like [n], optional
+        Variance of the noise on the plant state that the policy sees, ``u = pi(x + v, x_r)``,
+        ``v ~ N(0, diag(obs_noise_var))`` (e.g. ``model.noise_var``); ``None`` (default): the true state.
 
     Returns
     -------
     float, or (float, ndarray [len(policy.params)])
     """
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
+    problem = _problem(model, reference, Hr, obs_noise_var)
     with float64():
-        args = (policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), _problem(model, reference, Hr), H)
+        args = (policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         if grad:
             value, g_policy = _value_and_grad(*args)
             value, g = float(value), np.asarray(ravel_pytree(g_policy)[0], dtype=float)
@@ -221,8 +251,10 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
 
 
 def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
-                       mean0: object, cov0: object, H: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predicted beliefs and expected stage costs of the H-step propagation.
+                       mean0: object, cov0: object, H: int, *,
+                       obs_noise_var: object = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted beliefs and expected stage costs of the H-step propagation (arguments as for
+    :func:`long_term_cost`).
 
     Returns
     -------
@@ -234,9 +266,9 @@ def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, c
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
     if mean0.ndim != 1:
         raise ValueError("predict_trajectory takes one start belief, mean0 [q] and cov0 [q, q]")
+    problem = _problem(model, reference, Hr, obs_noise_var)
     with float64():
-        costs, beliefs = _trajectory(policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)),
-                                     _problem(model, reference, Hr), H)
+        costs, beliefs = _trajectory(policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         return np.asarray(beliefs.mean), np.asarray(beliefs.cov), np.asarray(costs)
 
 
@@ -244,8 +276,9 @@ _step = jax.jit(propagate_step)
 
 
 def one_step(policy: Policy, model: Any, reference: LinearReference, mean: object,
-             cov: object) -> tuple[np.ndarray, np.ndarray]:
-    """One propagation step ``p(x_tr) -> p(x_tr')`` as numpy arrays (for inspection and tests).
+             cov: object, *, obs_noise_var: object = None) -> tuple[np.ndarray, np.ndarray]:
+    """One propagation step ``p(x_tr) -> p(x_tr')`` as numpy arrays (for inspection and tests;
+    ``obs_noise_var`` as for :func:`long_term_cost`).
 
     Returns
     -------
@@ -254,6 +287,7 @@ def one_step(policy: Policy, model: Any, reference: LinearReference, mean: objec
     """
     q = policy.q
     _, Hr, mean, cov, _ = _check(policy, model, reference, SaturatingCost(np.zeros((q, q))), mean, cov, 1)
+    problem = _problem(model, reference, Hr, obs_noise_var)
     with float64():
-        nxt = _step(policy, Belief(jnp.asarray(mean), jnp.asarray(cov)), _problem(model, reference, Hr))
+        nxt = _step(policy, Belief(jnp.asarray(mean), jnp.asarray(cov)), problem)
         return np.asarray(nxt.mean), np.asarray(nxt.cov)

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import _io
-from ._checks import as_rng, as_vector, is_sample_period, positive_int
+from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, positive_int
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
@@ -229,6 +229,12 @@ class SelfTuningRegulator:
         where they rescue a search that starts in a region where the expected cost is flat and saturated
         (predicted near 0.8 in every iteration, the pole dropped every time), and change nothing otherwise;
         none on other plants. Empty: none.
+    observation_noise : {"none", "model"}, float or array_like [n]
+        Noise on the state that the policy sees in the belief propagation, ``u = pi(x + v, preview)``,
+        ``v ~ N(0, diag(std^2))``, as the policy sees a noisy state on the plant: ``"model"`` takes the GP's
+        noise standard deviations (pilco-matlab's propagation), a float or [n] array gives the standard
+        deviations, ``"none"`` (default) the true state. It makes the search pay for the input noise that high
+        gains on noisy measurements cause.
     robust_pairs : int
         Perturbation-robust policy search: the objective is the mean expected cost over the nominal parameters
         and ``2 * robust_pairs`` multiplicative perturbations ``theta * (1 + eps)`` and ``theta * (1 - eps)``
@@ -281,7 +287,8 @@ class SelfTuningRegulator:
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0, train_noise: float = 1.0,
-                 state_inputs: Any = "auto", model_lq_R: Any = None, robust_pairs: int = 0,
+                 state_inputs: Any = "auto", model_lq_R: Any = None, observation_noise: Any = "none",
+                 robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -343,6 +350,13 @@ class SelfTuningRegulator:
         self.model_lq_R = np.asarray(model_lq_R, dtype=float).ravel()
         if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
             raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
+        if isinstance(observation_noise, str):
+            if observation_noise not in ("model", "none"):
+                raise ValueError(f"observation_noise must be 'model', 'none' or standard deviations, got "
+                                 f"{observation_noise!r}")
+        else:
+            observation_noise = as_nonnegative("observation_noise", observation_noise, plant.n)
+        self.observation_noise = observation_noise
         self.robust_pairs = positive_int("robust_pairs", robust_pairs, minimum=0)
         if not (np.isfinite(robust_std) and robust_std > 0):
             raise ValueError(f"robust_std must be positive, got {robust_std}")
@@ -527,6 +541,18 @@ class SelfTuningRegulator:
             out.append(self._from_lq(lq))
         return out
 
+    @property
+    def obs_noise_var(self) -> np.ndarray | None:
+        """Noise variance [n] on the state the policy sees in the belief propagation (``observation_noise``),
+        or ``None``; the ``"model"`` setting needs a fitted model."""
+        if isinstance(self.observation_noise, np.ndarray):
+            return self.observation_noise**2
+        if self.observation_noise == "none":
+            return None
+        if self.model is None:
+            raise RuntimeError("observation_noise='model' needs the GP model: call fit() first")
+        return np.asarray(self.model.noise_var, dtype=float)
+
     def perturbations(self, n_params: int, rng: np.random.Generator) -> np.ndarray | None:
         """Relative parameter perturbations ``[2 * robust_pairs, n_params]`` of one robust policy search.
 
@@ -555,7 +581,8 @@ class SelfTuningRegulator:
             values = []
             for p in candidates:
                 try:
-                    values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H))
+                    values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
+                                                 obs_noise_var=self.obs_noise_var))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
@@ -565,7 +592,8 @@ class SelfTuningRegulator:
             try:
                 result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
                                          maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
-                                         perturbations=perturbations, progress=self.progress)
+                                         perturbations=perturbations, obs_noise_var=self.obs_noise_var,
+                                         progress=self.progress)
             except FloatingPointError as exc:
                 warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)

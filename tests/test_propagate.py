@@ -1,5 +1,7 @@
 """Augmented-state belief propagation: one step against Monte Carlo, exact gradient against finite differences."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from gptrack_ctrl.costs import SaturatingCost, tracking_cost
 from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.gp import GPModel
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy
-from gptrack_ctrl.propagate import long_term_cost, one_step, predict_trajectory
+from gptrack_ctrl.propagate import long_term_cost, noisy_policy_moments, one_step, predict_trajectory
 from gptrack_ctrl.reference import LinearReference
 
 N_STATE, N_INPUT, HR = 2, 1, 2
@@ -40,12 +42,24 @@ def make_policy(kind, rng):
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
 
 
-def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None):
+OBS_VAR = np.array([0.04, 0.09])  # noise variances on the two plant states that a policy may see
+
+
+def noisy_moments(policy, mean, cov, obs_var):
+    """``noisy_policy_moments`` as numpy arrays, ``obs_var`` [n] on the plant states (0 on the preview)."""
+    full = np.concatenate([obs_var, np.zeros(Q_DIM - N_STATE)])
+    with jax.enable_x64(True):
+        return [np.asarray(a) for a in noisy_policy_moments(policy, jnp.asarray(mean), jnp.asarray(cov),
+                                                            jnp.asarray(full))]
+
+
+def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None, obs_var=None):
     """Monte Carlo of one step from the joint Gaussian of (x_tr, u) that the step forms.
 
-    The GP sees the states ``state_inputs`` (all by default) and the input.
+    The GP sees the states ``state_inputs`` (all by default) and the input; with ``obs_var`` the policy sees
+    the plant state plus noise of that variance.
     """
-    Mu, Su, Cu = policy.moments(mean, cov)
+    Mu, Su, Cu = policy.moments(mean, cov) if obs_var is None else noisy_moments(policy, mean, cov, obs_var)
     jm = np.concatenate([mean, Mu])
     jc = np.block([[cov, Cu], [Cu.T, Su]])
     z = rng.multivariate_normal(jm, jc, n_samples, method="eigh")
@@ -73,6 +87,74 @@ def test_one_step_against_monte_carlo(problem, kind):
     np.testing.assert_array_less(np.abs(mc_cov - S1), 5 * se_cov + 1e-4)
     # all blocks are non-trivial, in particular the state-reference cross-covariance
     assert np.min(np.abs(S1[:N_STATE, N_STATE:])) > 10 * np.max(se_cov)
+
+
+@pytest.mark.parametrize("kind", ["linear", "saturated"])
+def test_moments_of_a_policy_that_sees_a_noisy_state_against_monte_carlo(problem, kind):
+    """u = policy(x_tr + v): mean, variance and cov(x_tr, u) (through the noise-free x_tr) of the samples, for
+    the policies whose moments are exact (the quadratic ones approximate the pre-sine signal as Gaussian)."""
+    _, _, mean, cov = problem
+    rng = np.random.default_rng(5)
+    policy = make_policy(kind, rng)
+    M, S, C = noisy_moments(policy, mean, cov, OBS_VAR)
+    n = 400_000
+    x = rng.multivariate_normal(mean, cov, n, method="eigh")
+    v = np.column_stack([np.sqrt(OBS_VAR) * rng.standard_normal((n, N_STATE)), np.zeros((n, Q_DIM - N_STATE))])
+    u = policy(x + v)
+    joint = np.cov(np.column_stack([x, u]).T)
+    mc_C, mc_S = joint[:Q_DIM, Q_DIM:], joint[Q_DIM:, Q_DIM:]
+    sd = np.sqrt(np.diag(joint))
+    se = np.sqrt((np.outer(sd, sd) ** 2 + joint**2) / n)
+    np.testing.assert_array_less(np.abs(u.mean(0) - M), 5 * np.sqrt(np.diag(mc_S) / n) + 1e-4)
+    np.testing.assert_array_less(np.abs(mc_S - S), 5 * se[Q_DIM:, Q_DIM:] + 1e-4)
+    np.testing.assert_array_less(np.abs(mc_C - C), 5 * se[:Q_DIM, Q_DIM:] + 1e-4)
+    # the noise changes the moments by more than the Monte Carlo error
+    M0, S0, C0 = policy.moments(mean, cov)
+    assert np.max(np.abs(S - S0)) > 10 * np.max(se[Q_DIM:, Q_DIM:]) or np.max(np.abs(C - C0)) > 10 * np.max(se)
+
+
+@pytest.mark.parametrize("kind", ["quadratic", "saturated-quadratic"])
+def test_a_quadratic_policy_on_a_noisy_state_has_its_moments_at_the_noisy_belief(problem, kind):
+    """M and S are the policy's moments at cov + diag(noise); C = cov(x_tr, u) = cov inv(cov_v) cov(x_tr + v, u),
+    the identity that the Monte Carlo samples of u = policy(x_tr + v) satisfy too."""
+    _, _, mean, cov = problem
+    rng = np.random.default_rng(7)
+    policy = make_policy(kind, rng)
+    cov_v = cov + np.diag(np.concatenate([OBS_VAR, np.zeros(Q_DIM - N_STATE)]))
+    M, S, C = noisy_moments(policy, mean, cov, OBS_VAR)
+    Mv, Sv, Cv = policy.moments(mean, cov_v)
+    np.testing.assert_allclose(M, Mv, rtol=1e-12)
+    np.testing.assert_allclose(S, Sv, rtol=1e-12)
+    np.testing.assert_allclose(C, cov @ np.linalg.solve(cov_v, Cv), rtol=1e-9, atol=1e-14)
+    n = 400_000
+    x = rng.multivariate_normal(mean, cov, n, method="eigh")
+    y = x + np.column_stack([np.sqrt(OBS_VAR) * rng.standard_normal((n, N_STATE)), np.zeros((n, Q_DIM - N_STATE))])
+    u = policy(y)[:, 0]
+    c_xu = (x - x.mean(0)).T @ (u - u.mean()) / n
+    c_yu = (y - y.mean(0)).T @ (u - u.mean()) / n
+    # c_xu - cov inv(cov_v) c_yu is the sample covariance of u with x - E[x | y], which is independent of y
+    sd_e = np.sqrt(np.clip(np.diag(cov - cov @ np.linalg.solve(cov_v, cov)), 0, None))  # 0 on the preview
+    np.testing.assert_array_less(np.abs(c_xu - cov @ np.linalg.solve(cov_v, c_yu)), 5 * np.std(u) * sd_e / np.sqrt(n)
+                                 + 1e-12)
+
+
+def test_one_step_with_a_noisy_policy_input_against_monte_carlo(problem):
+    gp, ref, mean, cov = problem
+    rng = np.random.default_rng(6)
+    policy = make_policy("quadratic", rng)
+    m1, S1 = one_step(policy, gp, ref, mean, cov, obs_noise_var=OBS_VAR)
+    n = 400_000
+    samples = sample_step(gp, ref, policy, mean, cov, n, rng, obs_var=OBS_VAR)
+    mc_mean, mc_cov = samples.mean(0), np.cov(samples.T)
+    np.testing.assert_array_less(np.abs(mc_mean - m1), 5 * np.sqrt(np.diag(mc_cov) / n) + 1e-4)
+    sd = np.sqrt(np.diag(mc_cov))
+    np.testing.assert_array_less(np.abs(mc_cov - S1), 5 * np.sqrt((np.outer(sd, sd) ** 2 + mc_cov**2) / n) + 1e-4)
+    m0, S0 = one_step(policy, gp, ref, mean, cov)
+    assert np.max(np.abs(S1 - S0)) > 1e-3
+    # zero noise is the noise-free step; a scalar is broadcast over the plant states
+    np.testing.assert_allclose(one_step(policy, gp, ref, mean, cov, obs_noise_var=0.0)[1], S0, atol=1e-10)
+    np.testing.assert_allclose(one_step(policy, gp, ref, mean, cov, obs_noise_var=0.05)[1],
+                               one_step(policy, gp, ref, mean, cov, obs_noise_var=[0.05, 0.05])[1], atol=1e-14)
 
 
 def test_one_step_with_a_gp_that_sees_only_some_states_against_monte_carlo(problem):
@@ -125,23 +207,28 @@ def test_predict_trajectory_consistent_with_long_term_cost(problem):
     assert long_term_cost(policy, gp, ref, cost, mean, cov, 6) == pytest.approx(costs.sum(), rel=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic"])
-def test_gradient_against_central_differences(problem, kind):
+@pytest.mark.parametrize("kind, obs_var", [("linear", None), ("quadratic", None), ("saturated", None),
+                                           ("saturated-quadratic", None), ("quadratic", OBS_VAR),
+                                           ("saturated", OBS_VAR)])
+def test_gradient_against_central_differences(problem, kind, obs_var):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(2)
     policy = make_policy(kind, rng)
     cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
     H = 8
-    value, grad = long_term_cost(policy, gp, ref, cost, mean, cov, H, grad=True)
+
+    def V(pol, grad=False):
+        return long_term_cost(pol, gp, ref, cost, mean, cov, H, grad=grad, obs_noise_var=obs_var)
+
+    value, grad = V(policy, grad=True)
     theta = policy.params
     fd = np.empty_like(theta)
     for i in range(len(theta)):
         h = 1e-5 * max(1.0, abs(theta[i]))
         e = np.zeros_like(theta)
         e[i] = h
-        fd[i] = (long_term_cost(policy.with_params(theta + e), gp, ref, cost, mean, cov, H)
-                 - long_term_cost(policy.with_params(theta - e), gp, ref, cost, mean, cov, H)) / (2 * h)
-    assert value == pytest.approx(long_term_cost(policy, gp, ref, cost, mean, cov, H))
+        fd[i] = (V(policy.with_params(theta + e)) - V(policy.with_params(theta - e))) / (2 * h)
+    assert value == pytest.approx(V(policy))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.abs(fd).max())
     assert np.abs(grad).max() > 1e-3
 
@@ -160,3 +247,7 @@ def test_bad_inputs_raise(problem):
         long_term_cost(LinearPolicy(np.zeros((2, Q_DIM)), [0.0, 0.0], [1.0, 1.0]), gp, ref, cost, mean, cov, 5)
     with pytest.raises(TypeError, match="model must be"):
         long_term_cost(policy, object(), ref, cost, mean, cov, 5)
+    with pytest.raises(ValueError, match="obs_noise_var must be finite and >= 0"):
+        long_term_cost(policy, gp, ref, cost, mean, cov, 5, obs_noise_var=[0.1, -0.1])
+    with pytest.raises(ValueError, match=r"obs_noise_var must have shape \[2\]"):
+        long_term_cost(policy, gp, ref, cost, mean, cov, 5, obs_noise_var=[0.1, 0.1, 0.1])

@@ -288,3 +288,22 @@ def test_bad_inputs_raise(problem):
         SelfTuningRegulator(plant, ref, 1).fit(rng=-1)
     with pytest.raises(RuntimeError, match="fit"):
         _ = SelfTuningRegulator(plant, ref, 1).controller
+
+
+def test_observation_noise_settings(problem):
+    """The noise on the state the policy sees in the propagation: none by default, stds, or the GP's."""
+    plant, ref = problem
+    assert SelfTuningRegulator(plant, ref, 1).obs_noise_var is None
+    np.testing.assert_allclose(SelfTuningRegulator(plant, ref, 1, observation_noise=0.02).obs_noise_var,
+                               np.full(plant.n, 4e-4))
+    stds = [0.01, 0.02, 0.03, 0.04]
+    np.testing.assert_allclose(SelfTuningRegulator(plant, ref, 1, observation_noise=stds).obs_noise_var,
+                               np.square(stds))
+    stc = SelfTuningRegulator(plant, ref, 1, observation_noise="model")
+    with pytest.raises(RuntimeError, match="fit"):
+        _ = stc.obs_noise_var
+    stc.fit(iterations=1, rng=0)
+    np.testing.assert_allclose(stc.obs_noise_var, stc.model.noise_var)
+    for bad in ("gp", None, -0.1, [0.1, 0.1]):
+        with pytest.raises(ValueError, match="observation_noise"):
+            SelfTuningRegulator(plant, ref, 1, observation_noise=bad)
