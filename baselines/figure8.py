@@ -120,7 +120,7 @@ def lq_grid(linear_model: Any, plant: Any, reference: Any, Hr: int, n_eval: int,
     _, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=R_GRID, horizon=round(LQ_HORIZON_SECONDS / plant.dt),
                                n_trajectories=n_eval, T=T, rng=np.random.default_rng(eval_seed + 1), x0_std=x0_std,
                                model=linear_model)
-    return {"R": sweep.R.tolist(), "mean": sweep.mean.tolist(), "falls": sweep.table.falls[:-1].tolist()}
+    return {"R": sweep.R.tolist(), "mean": sweep.mean.tolist(), "falls": sweep.falls.tolist()}
 
 
 def tables(records: list[dict]) -> str:

@@ -55,9 +55,8 @@ def as_vector(name: str, value: object, size: int | None = None) -> np.ndarray:
 
 def as_nonnegative(name: str, value: object, size: int) -> np.ndarray:
     """Return a finite, non-negative float64 vector of length ``size``; a scalar is broadcast to it."""
-    if np.ndim(value) == 0:
-        value = np.full(size, np.asarray(value, dtype=float))
-    arr = as_array(name, value, (size,), finite=False)
+    arr = as_array(name, np.full(size, np.asarray(value, dtype=float)) if np.ndim(value) == 0 else value, (size,),
+                   finite=False)
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
     return arr

@@ -606,6 +606,11 @@ class LQSweep:
     zero_stderr: float = float("nan")
 
     @property
+    def falls(self) -> np.ndarray:
+        """Falls per weight [len(R)], in grid order (the rows of ``table`` before ``"zero"``)."""
+        return np.asarray(self.table.falls[:len(self.R)])
+
+    @property
     def best_R(self) -> float:
         """Input weight with the lowest evaluated cost."""
         return float(self.R[self.best])

@@ -575,6 +575,7 @@ class SelfTuningRegulator:
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
         perturbations = self.perturbations(self._policy.params.size, rng)
+        obs_noise_var = self.obs_noise_var
         starts = [self._policy]
         candidates = self.model_lq_policies()
         if candidates:
@@ -582,7 +583,7 @@ class SelfTuningRegulator:
             for p in candidates:
                 try:
                     values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
-                                                 obs_noise_var=self.obs_noise_var))
+                                                 obs_noise_var=obs_noise_var))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
@@ -592,7 +593,7 @@ class SelfTuningRegulator:
             try:
                 result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
                                          maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
-                                         perturbations=perturbations, obs_noise_var=self.obs_noise_var,
+                                         perturbations=perturbations, obs_noise_var=obs_noise_var,
                                          progress=self.progress)
             except FloatingPointError as exc:
                 warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
