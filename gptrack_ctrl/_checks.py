@@ -62,6 +62,13 @@ def as_nonnegative(name: str, value: object, size: int) -> np.ndarray:
     return arr
 
 
+def nonnegative_float(name: str, value: object) -> float:
+    """Return a finite, non-negative scalar as a float."""
+    if np.ndim(value) != 0 or isinstance(value, bool):
+        raise ValueError(f"{name} must be a finite scalar >= 0, got {value!r}")
+    return float(as_nonnegative(name, value, 1)[0])
+
+
 def as_square(name: str, value: object, size: int | None = None) -> np.ndarray:
     """Return a square float64 matrix of side ``size``."""
     arr = as_array(name, np.atleast_2d(np.asarray(value, dtype=float)) if np.ndim(value) < 2 else value)

@@ -11,7 +11,7 @@ import numpy as np
 import scipy.optimize
 from tqdm.auto import tqdm
 
-from ._checks import check_rng, positive_int
+from ._checks import check_rng, nonnegative_float, positive_int
 from .costs import StageCost
 from .policies import Policy
 from .propagate import long_term_cost
@@ -50,7 +50,7 @@ class OptimizationResult:
 def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
-                    perturbations: object = None, obs_noise_var: object = None,
+                    perturbations: object = None, obs_noise_var: object = None, input_weight: float = 0.0,
                     progress: bool = False) -> OptimizationResult:
     """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
 
@@ -83,6 +83,9 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
         ``value`` and ``initial_value`` of the result are then robust costs.
     obs_noise_var : float or array_like [n], optional
         Noise variance on the state the policy sees (see :func:`~gptrack_ctrl.propagate.long_term_cost`).
+    input_weight : float
+        Weight of the expected input energy per step (see :func:`~gptrack_ctrl.propagate.long_term_cost`);
+        ``value`` and ``initial_value`` then include it.
     progress : bool
         Show a progress bar over function evaluations.
 
@@ -119,7 +122,7 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
         values, grads = [], []
         for scale in scales:
             out = long_term_cost(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
-                                 grad=grad, obs_noise_var=obs_noise_var)
+                                 grad=grad, obs_noise_var=obs_noise_var, input_weight=input_weight)
             values.append(out[0] if grad else out)
             if grad:
                 grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)
@@ -129,7 +132,9 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
     initial = objective(theta0, False)
     best_theta, best_value = theta0.copy(), initial
     bar = tqdm(desc="policy search", unit="eval", disable=not progress, leave=False)
-    fail_value = float(H) * bound + 1.0  # above any finite value: V <= H * upper_bound
+    u_max = np.asarray(policy.u_max, dtype=float)
+    # above any finite value: V <= H (upper_bound + rho |u_max|^2), every policy here being bounded by u_max
+    fail_value = float(H) * (bound + nonnegative_float("input_weight", input_weight) * float(u_max @ u_max)) + 1.0
 
     def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal best_theta, best_value

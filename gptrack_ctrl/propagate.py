@@ -25,7 +25,10 @@ Step 3 is :func:`gptrack_ctrl.gaussian.linear_predict`, the predict of
 :func:`gptrack_ctrl.gaussian.conditional_cross_cov`: the learned and the classical side share the reference's
 Kalman propagation.
 
-The objective is :math:`V(\psi) = \sum_{k=1}^{H} E[c(x^{tr}_k)]`. Its gradient with respect to the policy
+The objective is :math:`V(\psi) = \sum_{k=1}^{H} E[c(x^{tr}_k)]`, plus
+:math:`\rho \sum_{k=0}^{H-1} E[u_k^\top u_k] = \rho \sum_k (\|\mu_{u,k}\|^2 + \operatorname{tr}\Sigma_{u,k})` with an
+input weight :math:`\rho > 0` (from the policy moments of step 1, the same noisy-state moments when the
+policy sees a noisy state). Its gradient with respect to the policy
 comes from JAX reverse mode through a ``lax.scan`` over the H steps. Policies, costs and the GP factors are
 pytrees, so the propagation is three module-level jitted functions of them (value, value and gradient,
 trajectory): XLA compiles once per structure and shape (policy kind, ``u_max``, cost kind, H, state and
@@ -44,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._checks import as_nonnegative, as_psd, as_vector, positive_int
+from ._checks import as_nonnegative, as_psd, as_vector, nonnegative_float, positive_int
 from ._numpy_api import float64
 from .costs import SaturatingCost, StageCost
 from .gaussian import conditional_cross_cov, joint, linear_predict, symmetrize
@@ -62,14 +65,16 @@ class Belief(NamedTuple):
 
 
 class Problem(NamedTuple):
-    """The non-differentiated data of one propagation: GP factors, GP input map, the preview model and the
-    variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state)."""
+    """The non-differentiated data of one propagation: GP factors, GP input map, the preview model, the
+    variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state) and
+    the weight of the expected input energy in the stage cost (``None``: no input term)."""
 
     factors: GPFactors
-    P: jax.Array
-    A_r: jax.Array
-    B_r: jax.Array
-    obs_var: jax.Array | None = None
+    P: np.ndarray
+    A_r: np.ndarray
+    B_r: np.ndarray
+    obs_var: np.ndarray | None = None
+    input_weight: np.float64 | None = None
 
 
 def noisy_policy_moments(policy: Policy, mean: jax.Array, cov: jax.Array,
@@ -132,12 +137,17 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
 
 def _rollout(policy: Policy, cost: StageCost, belief0: Belief, problem: Problem,
              H: int) -> tuple[jax.Array, Belief]:
-    """Expected stage costs [H] and the beliefs [H] after each step."""
+    """Expected stage costs [H] and the beliefs [H] after each step; with ``problem.input_weight`` each stage
+    cost ``k`` also holds ``rho E[u_{k-1}^T u_{k-1}]``."""
     weights = pair_weights(problem.factors)                             # data only: once, not per step
 
     def body(belief: Belief, _: None) -> tuple[Belief, tuple[jax.Array, Belief]]:
         nxt = propagate_step(policy, belief, problem, weights)
-        return nxt, (cost.jax_expected(nxt.mean, nxt.cov), nxt)
+        stage = cost.jax_expected(nxt.mean, nxt.cov)
+        if problem.input_weight is not None:  # the step's policy moments again: small next to the GP's
+            M_u, S_u, _ = noisy_policy_moments(policy, belief.mean, belief.cov, problem.obs_var)
+            stage = stage + problem.input_weight * (M_u @ M_u + jnp.trace(S_u))
+        return nxt, (stage, nxt)
 
     _, (costs, beliefs) = jax.lax.scan(body, belief0, None, length=H)
     return costs, beliefs
@@ -156,13 +166,19 @@ _value_and_grad = jax.jit(jax.value_and_grad(_total), static_argnums=4)
 _trajectory = jax.jit(_rollout, static_argnums=4)
 
 
-def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None) -> Problem:
+def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None,
+             input_weight: object = 0.0) -> Problem:
+    """The propagation's data as float64 numpy arrays, which the jitted functions take as float64 (a JAX
+    array made here, outside the float64 scope of the call, would be float32)."""
     gp: GPModel = getattr(model, "gp", model)
     P = model.input_map if hasattr(model, "input_map") else np.eye(gp.D)
     A_r, B_r, _ = reference.augment(Hr)
     obs_var = None if obs_noise_var is None else \
-        jnp.asarray(np.concatenate([as_nonnegative("obs_noise_var", obs_noise_var, gp.E), np.zeros(A_r.shape[0])]))
-    return Problem(gp.factors, jnp.asarray(P), jnp.asarray(A_r), jnp.asarray(B_r), obs_var)
+        np.concatenate([as_nonnegative("obs_noise_var", obs_noise_var, gp.E), np.zeros(A_r.shape[0])])
+    rho = nonnegative_float("input_weight", input_weight)
+    weight = None if rho == 0 else np.float64(rho)  # 0: the structure (and program) without the input term
+    return Problem(gp.factors, np.asarray(P, dtype=float), np.asarray(A_r, dtype=float),
+                   np.asarray(B_r, dtype=float), obs_var, weight)
 
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
@@ -206,8 +222,9 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
 
 def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                    mean0: object, cov0: object, H: int, grad: bool = False, *,
-                   obs_noise_var: object = None) -> float | tuple[float, np.ndarray]:
-    r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)]` of a policy under the GP model.
+                   obs_noise_var: object = None, input_weight: float = 0.0) -> float | tuple[float, np.ndarray]:
+    r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)] + \rho \sum_{k=0}^{H-1} E[u_k^\top u_k]` of a
+    policy under the GP model.
 
     Parameters
     ----------
@@ -230,13 +247,16 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
     obs_noise_var : float or array_like [n], optional
         Variance of the noise on the plant state that the policy sees, ``u = pi(x + v, x_r)``,
         ``v ~ N(0, diag(obs_noise_var))`` (e.g. ``model.noise_var``); ``None`` (default): the true state.
+    input_weight : float
+        ``rho >= 0``, the weight of the expected input energy ``E[u^T u]`` per step (of the input that the
+        policy computes, before the plant). 0 (default): the state cost alone.
 
     Returns
     -------
     float, or (float, ndarray [len(policy.params)])
     """
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
-    problem = _problem(model, reference, Hr, obs_noise_var)
+    problem = _problem(model, reference, Hr, obs_noise_var, input_weight)
     with float64():
         args = (policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         if grad:
@@ -251,8 +271,8 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
 
 
 def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
-                       mean0: object, cov0: object, H: int, *,
-                       obs_noise_var: object = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       mean0: object, cov0: object, H: int, *, obs_noise_var: object = None,
+                       input_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted beliefs and expected stage costs of the H-step propagation (arguments as for
     :func:`long_term_cost`).
 
@@ -261,12 +281,12 @@ def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, c
     means : ndarray [H, q]
     covs : ndarray [H, q, q]
     costs : ndarray [H]
-        ``E[c(x_tr_k)]``, ``k = 1 .. H``.
+        ``E[c(x_tr_k)]``, ``k = 1 .. H`` (plus ``input_weight * E[u_{k-1}^T u_{k-1}]``).
     """
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
     if mean0.ndim != 1:
         raise ValueError("predict_trajectory takes one start belief, mean0 [q] and cov0 [q, q]")
-    problem = _problem(model, reference, Hr, obs_noise_var)
+    problem = _problem(model, reference, Hr, obs_noise_var, input_weight)
     with float64():
         costs, beliefs = _trajectory(policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         return np.asarray(beliefs.mean), np.asarray(beliefs.cov), np.asarray(costs)

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import _io
-from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, positive_int
+from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, nonnegative_float, positive_int
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
@@ -235,6 +235,13 @@ class SelfTuningRegulator:
         noise standard deviations (pilco-matlab's propagation), a float or [n] array gives the standard
         deviations, ``"none"`` (default) the true state. It makes the search pay for the input noise that high
         gains on noisy measurements cause.
+    input_weight : float
+        ``rho >= 0``: the policy search minimises the expected cost plus ``rho E[u^T u]`` per step (the
+        policy's input moments, with the noisy-state moments under ``observation_noise``), as the LQ
+        objective weighs the input by ``R``. The saturating cost is ``d^2 / (2 sigma_c^2)`` for a small tip
+        error ``d``, so ``rho = R / (2 sigma_c^2)`` weighs the input as an LQ tracker of weight ``R`` on the
+        squared tip error does. The predicted cost of :attr:`history` is the state cost alone. 0 (default):
+        no input term.
     robust_pairs : int
         Perturbation-robust policy search: the objective is the mean expected cost over the nominal parameters
         and ``2 * robust_pairs`` multiplicative perturbations ``theta * (1 + eps)`` and ``theta * (1 - eps)``
@@ -288,7 +295,7 @@ class SelfTuningRegulator:
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0, train_noise: float = 1.0,
                  state_inputs: Any = "auto", model_lq_R: Any = None, observation_noise: Any = "none",
-                 robust_pairs: int = 0,
+                 input_weight: float = 0.0, robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -357,6 +364,7 @@ class SelfTuningRegulator:
         else:
             observation_noise = as_nonnegative("observation_noise", observation_noise, plant.n)
         self.observation_noise = observation_noise
+        self.input_weight = nonnegative_float("input_weight", input_weight)
         self.robust_pairs = positive_int("robust_pairs", robust_pairs, minimum=0)
         if not (np.isfinite(robust_std) and robust_std > 0):
             raise ValueError(f"robust_std must be positive, got {robust_std}")
@@ -517,6 +525,9 @@ class SelfTuningRegulator:
             fallback = True
         else:
             self._policy, predicted = result.policy, result.value / self.H
+            if self.input_weight:  # the state cost alone, comparable with the realised cost
+                predicted = long_term_cost(self._policy, self.model, self.model_reference, self.cost, mean0, cov0,
+                                           self.H, obs_noise_var=self.obs_noise_var) / self.H
         return predicted, t_gp, result, fallback
 
     def model_lq_policies(self) -> list[Policy]:
@@ -583,7 +594,7 @@ class SelfTuningRegulator:
             for p in candidates:
                 try:
                     values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
-                                                 obs_noise_var=obs_noise_var))
+                                                 obs_noise_var=obs_noise_var, input_weight=self.input_weight))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
@@ -594,7 +605,7 @@ class SelfTuningRegulator:
                 result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
                                          maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
                                          perturbations=perturbations, obs_noise_var=obs_noise_var,
-                                         progress=self.progress)
+                                         input_weight=self.input_weight, progress=self.progress)
             except FloatingPointError as exc:
                 warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)

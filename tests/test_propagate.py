@@ -207,10 +207,49 @@ def test_predict_trajectory_consistent_with_long_term_cost(problem):
     assert long_term_cost(policy, gp, ref, cost, mean, cov, 6) == pytest.approx(costs.sum(), rel=1e-12)
 
 
-@pytest.mark.parametrize("kind, obs_var", [("linear", None), ("quadratic", None), ("saturated", None),
-                                           ("saturated-quadratic", None), ("quadratic", OBS_VAR),
-                                           ("saturated", OBS_VAR)])
-def test_gradient_against_central_differences(problem, kind, obs_var):
+def test_preview_block_is_the_references_float64_predict(problem):
+    """The preview part of every propagated belief is the reference's own Kalman predict in float64 (the
+    propagation's reference matrices were once built as float32, off by about 1e-8)."""
+    gp, ref, mean, cov = problem
+    policy = make_policy("saturated", np.random.default_rng(5))
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    means, covs, _ = predict_trajectory(policy, gp, ref, cost, mean, cov, 5)
+    m_r, P_r = mean[N_STATE:], cov[N_STATE:, N_STATE:]
+    for k in range(5):
+        m_r, P_r, _ = ref.predict(m_r, P_r, HR)
+        np.testing.assert_allclose(means[k, N_STATE:], m_r, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(covs[k, N_STATE:, N_STATE:], P_r, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("obs_var", [None, OBS_VAR])
+@pytest.mark.parametrize("kind", ["linear", "saturated-quadratic"])
+def test_input_weight_adds_the_expected_input_energy(problem, kind, obs_var):
+    """``V(rho) = V(0) + rho sum_k E[u_k^T u_k]``, with the input moments of each step's belief (the start and
+    the first H - 1 predicted ones) computed outside the propagation."""
+    gp, ref, mean, cov = problem
+    policy = make_policy(kind, np.random.default_rng(4))
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    H, rho = 6, 0.3
+    means, covs, costs = predict_trajectory(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var)
+    energy = []
+    for m, S in zip([mean, *means[:-1]], [cov, *covs[:-1]]):
+        M_u, S_u = (noisy_moments(policy, m, S, obs_var) if obs_var is not None else policy.moments(m, S))[:2]
+        energy.append(M_u @ M_u + np.trace(S_u))
+    _, _, costs_rho = predict_trajectory(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var,
+                                         input_weight=rho)
+    np.testing.assert_allclose(costs_rho, costs + rho * np.array(energy), rtol=1e-10)
+    assert min(energy) > 1e-3
+    v0 = long_term_cost(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var)
+    assert long_term_cost(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var, input_weight=rho) == \
+        pytest.approx(v0 + rho * sum(energy), rel=1e-10)
+    assert long_term_cost(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var, input_weight=0.0) == v0
+
+
+@pytest.mark.parametrize("kind, obs_var, rho", [("linear", None, 0.0), ("quadratic", None, 0.0),
+                                                ("saturated", None, 0.0), ("saturated-quadratic", None, 0.0),
+                                                ("quadratic", OBS_VAR, 0.0), ("saturated", OBS_VAR, 0.0),
+                                                ("linear", None, 0.2), ("saturated", OBS_VAR, 0.2)])
+def test_gradient_against_central_differences(problem, kind, obs_var, rho):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(2)
     policy = make_policy(kind, rng)
@@ -218,7 +257,8 @@ def test_gradient_against_central_differences(problem, kind, obs_var):
     H = 8
 
     def V(pol, grad=False):
-        return long_term_cost(pol, gp, ref, cost, mean, cov, H, grad=grad, obs_noise_var=obs_var)
+        return long_term_cost(pol, gp, ref, cost, mean, cov, H, grad=grad, obs_noise_var=obs_var,
+                              input_weight=rho)
 
     value, grad = V(policy, grad=True)
     theta = policy.params
@@ -251,3 +291,6 @@ def test_bad_inputs_raise(problem):
         long_term_cost(policy, gp, ref, cost, mean, cov, 5, obs_noise_var=[0.1, -0.1])
     with pytest.raises(ValueError, match=r"obs_noise_var must have shape \[2\]"):
         long_term_cost(policy, gp, ref, cost, mean, cov, 5, obs_noise_var=[0.1, 0.1, 0.1])
+    for bad in (-0.1, np.nan, np.inf, [0.1, 0.2], True):
+        with pytest.raises(ValueError, match="input_weight must be"):
+            long_term_cost(policy, gp, ref, cost, mean, cov, 5, input_weight=bad)

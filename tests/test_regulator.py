@@ -7,6 +7,7 @@ import pytest
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
 from gptrack_ctrl.plants import CartPole, Plant
 from gptrack_ctrl.policies import SaturatedLinearPolicy
+from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.regulator import LearnedTracker, SelfTuningRegulator, load
 from gptrack_ctrl.simulate import ZeroController, evaluate, simulate
@@ -288,6 +289,30 @@ def test_bad_inputs_raise(problem):
         SelfTuningRegulator(plant, ref, 1).fit(rng=-1)
     with pytest.raises(RuntimeError, match="fit"):
         _ = SelfTuningRegulator(plant, ref, 1).controller
+
+
+def test_input_weight_trades_cost_for_input_energy(problem):
+    """With an input weight the search ends at a policy of lower expected input energy than without (same seed,
+    same first model), and the history's predicted cost is the state cost alone."""
+    plant, ref = problem
+    kwargs = dict(progress=False, initial_seconds=3.0, rollout_seconds=1.5, opt_maxiter=15, horizon=1.5)
+    plain = SelfTuningRegulator(plant, ref, 1, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
+    weighted = SelfTuningRegulator(plant, ref, 1, input_weight=0.05, **kwargs).fit(iterations=1,
+                                                                                 rng=np.random.default_rng(5))
+    assert weighted.input_weight == 0.05 and plain.input_weight == 0.0
+    mean0, cov0 = plain.initial_belief()
+
+    def energy(stc):  # sum_k E[u_k^T u_k] of its policy under the plain learner's model
+        args = (stc.controller.policy, plain.model, plain.model_reference, plain.cost, mean0, cov0, plain.H)
+        return long_term_cost(*args, input_weight=1.0) - long_term_cost(*args)
+
+    assert energy(weighted) < 0.8 * energy(plain)
+    predicted = long_term_cost(weighted.controller.policy, weighted.model, weighted.model_reference,
+                               weighted.cost, mean0, cov0, weighted.H) / weighted.H
+    assert weighted.history[-1].predicted_cost == pytest.approx(predicted, rel=1e-10)
+    for bad in (-0.1, np.nan, [0.1]):
+        with pytest.raises(ValueError, match="input_weight"):
+            SelfTuningRegulator(plant, ref, 1, input_weight=bad)
 
 
 def test_observation_noise_settings(problem):
