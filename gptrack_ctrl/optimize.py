@@ -51,13 +51,16 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
                     perturbations: object = None, obs_noise_var: object = None, input_weight: float = 0.0,
-                    progress: bool = False) -> OptimizationResult:
+                    delta_scales: object = None, progress: bool = False) -> OptimizationResult:
     """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
 
     With ``perturbations`` ``eps`` [P, n_params] the objective is the perturbation-robust cost
     ``(V(theta) + sum_i V(theta * (1 + eps_i))) / (P + 1)``: the nominal and ``P`` fixed multiplicative
     perturbations of the parameters (common random numbers, so the objective stays deterministic), with the
     gradient by the chain rule. A policy on the edge of a cliff of the expected cost then scores the cliff.
+    With ``delta_scales`` ``d`` [S, n] it is the mean over an ensemble of ``S`` models, the GP's predicted
+    increment scaled per state by each row (``long_term_cost(..., delta_scale=d_s)``; a row of ones is the GP
+    itself): a policy must then work on every model, not only on the one whose errors it can exploit.
 
     The first run starts from ``policy``; each restart starts from the best parameters so far perturbed by
     ``restart_scale * (|theta| + 0.1) * N(0, 1)`` (``rng`` required when ``restarts > 0``). The lowest cost
@@ -86,6 +89,9 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
     input_weight : float
         Weight of the expected input energy per step (see :func:`~gptrack_ctrl.propagate.long_term_cost`);
         ``value`` and ``initial_value`` then include it.
+    delta_scales : array_like [S, n], optional
+        Increment scales of the model ensemble; ``None`` (default): the GP alone. ``value`` and
+        ``initial_value`` are then ensemble means.
     progress : bool
         Show a progress bar over function evaluations.
 
@@ -116,16 +122,25 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
         if eps.ndim != 2 or eps.shape[1] != theta0.size or not np.all(np.isfinite(eps)):
             raise ValueError(f"perturbations must be finite [P, {theta0.size}], got shape {list(eps.shape)}")
         scales = np.vstack([scales, 1.0 + eps])
+    models: list[np.ndarray | None] = [None]
+    if delta_scales is not None:
+        d = np.asarray(delta_scales, dtype=float)
+        if d.ndim != 2 or not d.shape[0] or not np.all(np.isfinite(d)) or np.any(d < 0):
+            raise ValueError(f"delta_scales must be finite, non-negative [S, n], got {delta_scales!r}")
+        models = list(d)
 
     def objective(theta: np.ndarray, grad: bool) -> float | tuple[float, np.ndarray]:
-        """Mean of the expected costs (and gradients) over the nominal and perturbed parameters."""
+        """Mean of the expected costs (and gradients) over the nominal and perturbed parameters and over the
+        models of the ensemble."""
         values, grads = [], []
         for scale in scales:
-            out = long_term_cost(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
-                                 grad=grad, obs_noise_var=obs_noise_var, input_weight=input_weight)
-            values.append(out[0] if grad else out)
-            if grad:
-                grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)
+            for delta_scale in models:
+                out = long_term_cost(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
+                                     grad=grad, obs_noise_var=obs_noise_var, input_weight=input_weight,
+                                     delta_scale=delta_scale)
+                values.append(out[0] if grad else out)
+                if grad:
+                    grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)
         value = float(np.mean(values))
         return (value, np.mean(grads, axis=0)) if grad else value
 

@@ -13,7 +13,10 @@ One step maps :math:`p(x^{tr}_k) = N(\mu, \Sigma)`, :math:`x^{tr} = [x; x^r]`, t
    sees): :math:`\Delta_k = x_{k+1} - x_k` with
    :math:`V = \operatorname{cov}((x, u))^{-1} \operatorname{cov}((x, u), \Delta) = P^T V_z`, since
    :math:`\Delta` depends on :math:`(x, u)` only through :math:`z`;
-   :math:`x_{k+1} = x_k + \Delta_k + w_k`, :math:`w_k \sim N(0, \operatorname{diag}(\sigma_n^2))`;
+   :math:`x_{k+1} = x_k + \Delta_k + w_k`, :math:`w_k \sim N(0, \operatorname{diag}(\sigma_n^2))`; a perturbed
+   model of the ensemble used for robust policy search scales the increment per state,
+   :math:`\Delta_k \to \operatorname{diag}(d)\,\Delta_k` (mean :math:`d \circ M`, covariance
+   :math:`D S D`, :math:`V \to V D`);
 3. Kalman predict of the preview state :math:`x^r_{k+1} = A_r x^r_k + B_r n_k`;
 4. cross-covariances by conditional independence: :math:`\Delta \perp x^r \mid (x, u)` gives
    :math:`\operatorname{cov}(x^r, \Delta) = \operatorname{cov}(x^r, (x, u))\,V`, hence
@@ -66,8 +69,9 @@ class Belief(NamedTuple):
 
 class Problem(NamedTuple):
     """The non-differentiated data of one propagation: GP factors, GP input map, the preview model, the
-    variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state) and
-    the weight of the expected input energy in the stage cost (``None``: no input term)."""
+    variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state), the
+    weight of the expected input energy in the stage cost (``None``: no input term) and the per-state scale
+    [n] of the GP's predicted increment (``None``: the GP as it is)."""
 
     factors: GPFactors
     P: np.ndarray
@@ -75,6 +79,7 @@ class Problem(NamedTuple):
     B_r: np.ndarray
     obs_var: np.ndarray | None = None
     input_weight: np.float64 | None = None
+    delta_scale: np.ndarray | None = None
 
 
 def noisy_policy_moments(policy: Policy, mean: jax.Array, cov: jax.Array,
@@ -122,6 +127,9 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
     s_in = jnp.concatenate([cov_tr_in[:n], jnp.concatenate([Cu[:n].T, Su], axis=1)], axis=0)
     P = problem.P                                                       # GP input z = P (x, u)
     M_d, S_d, V_z = gp_moments(problem.factors, P @ m_in, P @ s_in @ P.T, weights)
+    if problem.delta_scale is not None:                                 # Delta -> diag(d) Delta
+        d = problem.delta_scale
+        M_d, S_d, V_z = d * M_d, d[:, None] * S_d * d[None, :], V_z * d[None, :]
     V = P.T @ V_z                                                       # inv(s_in) cov((x,u), Delta)
     cov_d_tr = conditional_cross_cov(V, cov_tr_in.T)                    # cov(Delta, x_tr)    [n, q]
     # x' = x + Delta + w
@@ -167,7 +175,7 @@ _trajectory = jax.jit(_rollout, static_argnums=4)
 
 
 def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None,
-             input_weight: object = 0.0) -> Problem:
+             input_weight: object = 0.0, delta_scale: object = None) -> Problem:
     """The propagation's data as float64 numpy arrays, which the jitted functions take as float64 (a JAX
     array made here, outside the float64 scope of the call, would be float32)."""
     gp: GPModel = getattr(model, "gp", model)
@@ -177,8 +185,9 @@ def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: obj
         np.concatenate([as_nonnegative("obs_noise_var", obs_noise_var, gp.E), np.zeros(A_r.shape[0])])
     rho = nonnegative_float("input_weight", input_weight)
     weight = None if rho == 0 else np.float64(rho)  # 0: the structure (and program) without the input term
+    scale = None if delta_scale is None else as_nonnegative("delta_scale", delta_scale, gp.E)
     return Problem(gp.factors, np.asarray(P, dtype=float), np.asarray(A_r, dtype=float),
-                   np.asarray(B_r, dtype=float), obs_var, weight)
+                   np.asarray(B_r, dtype=float), obs_var, weight, scale)
 
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
@@ -222,7 +231,8 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
 
 def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                    mean0: object, cov0: object, H: int, grad: bool = False, *,
-                   obs_noise_var: object = None, input_weight: float = 0.0) -> float | tuple[float, np.ndarray]:
+                   obs_noise_var: object = None, input_weight: float = 0.0,
+                   delta_scale: object = None) -> float | tuple[float, np.ndarray]:
     r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)] + \rho \sum_{k=0}^{H-1} E[u_k^\top u_k]` of a
     policy under the GP model.
 
@@ -250,13 +260,16 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
     input_weight : float
         ``rho >= 0``, the weight of the expected input energy ``E[u^T u]`` per step (of the input that the
         policy computes, before the plant). 0 (default): the state cost alone.
+    delta_scale : array_like [n], optional
+        A perturbed model: the GP's predicted increment ``x_{k+1} - x_k`` scaled per state, ``Delta -> d * Delta``
+        (the process noise unchanged); ``None`` (default): the model as it is.
 
     Returns
     -------
     float, or (float, ndarray [len(policy.params)])
     """
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
-    problem = _problem(model, reference, Hr, obs_noise_var, input_weight)
+    problem = _problem(model, reference, Hr, obs_noise_var, input_weight, delta_scale)
     with float64():
         args = (policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         if grad:
@@ -272,7 +285,8 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
 
 def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                        mean0: object, cov0: object, H: int, *, obs_noise_var: object = None,
-                       input_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       input_weight: float = 0.0,
+                       delta_scale: object = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted beliefs and expected stage costs of the H-step propagation (arguments as for
     :func:`long_term_cost`).
 
@@ -286,7 +300,7 @@ def predict_trajectory(policy: Policy, model: Any, reference: LinearReference, c
     _, Hr, mean0, cov0, H = _check(policy, model, reference, cost, mean0, cov0, H)
     if mean0.ndim != 1:
         raise ValueError("predict_trajectory takes one start belief, mean0 [q] and cov0 [q, q]")
-    problem = _problem(model, reference, Hr, obs_noise_var, input_weight)
+    problem = _problem(model, reference, Hr, obs_noise_var, input_weight, delta_scale)
     with float64():
         costs, beliefs = _trajectory(policy, cost, Belief(jnp.asarray(mean0), jnp.asarray(cov0)), problem, H)
         return np.asarray(beliefs.mean), np.asarray(beliefs.cov), np.asarray(costs)
@@ -296,9 +310,9 @@ _step = jax.jit(propagate_step)
 
 
 def one_step(policy: Policy, model: Any, reference: LinearReference, mean: object,
-             cov: object, *, obs_noise_var: object = None) -> tuple[np.ndarray, np.ndarray]:
+             cov: object, *, obs_noise_var: object = None, delta_scale: object = None) -> tuple[np.ndarray, np.ndarray]:
     """One propagation step ``p(x_tr) -> p(x_tr')`` as numpy arrays (for inspection and tests;
-    ``obs_noise_var`` as for :func:`long_term_cost`).
+    ``obs_noise_var`` and ``delta_scale`` as for :func:`long_term_cost`).
 
     Returns
     -------
@@ -307,7 +321,7 @@ def one_step(policy: Policy, model: Any, reference: LinearReference, mean: objec
     """
     q = policy.q
     _, Hr, mean, cov, _ = _check(policy, model, reference, SaturatingCost(np.zeros((q, q))), mean, cov, 1)
-    problem = _problem(model, reference, Hr, obs_noise_var)
+    problem = _problem(model, reference, Hr, obs_noise_var, delta_scale=delta_scale)
     with float64():
         nxt = _step(policy, Belief(jnp.asarray(mean), jnp.asarray(cov)), problem)
         return np.asarray(nxt.mean), np.asarray(nxt.cov)

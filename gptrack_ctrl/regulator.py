@@ -242,6 +242,16 @@ class SelfTuningRegulator:
         error ``d``, so ``rho = R / (2 sigma_c^2)`` weighs the input as an LQ tracker of weight ``R`` on the
         squared tip error does. The predicted cost of :attr:`history` is the state cost alone. 0 (default):
         no input term.
+    model_ensemble : float
+        ``eps >= 0``: the policy search minimises the mean expected cost over three models, the GP and the GP
+        with its predicted increments of the ``ensemble_states`` scaled by ``1 - eps`` and ``1 + eps``
+        (:attr:`delta_scales`). The moment-matched propagation treats the GP's uncertainty as independent
+        from step to step, so a policy can sit where a small persistent error of the model, such as a few
+        percent on the angular accelerations, makes a lightly damped loop unstable; it must now work on all
+        three. The predicted cost of :attr:`history` is the GP's alone. 0 (default): the GP alone.
+    ensemble_states : "auto" or sequence of int
+        States whose increments the ensemble scales: ``"auto"``, the rates of the plant's angles (the state
+        after each angle, ``[.., theta, thetadot, ..]`` as in the plants here).
     robust_pairs : int
         Perturbation-robust policy search: the objective is the mean expected cost over the nominal parameters
         and ``2 * robust_pairs`` multiplicative perturbations ``theta * (1 + eps)`` and ``theta * (1 - eps)``
@@ -295,7 +305,8 @@ class SelfTuningRegulator:
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0, train_noise: float = 1.0,
                  state_inputs: Any = "auto", model_lq_R: Any = None, observation_noise: Any = "none",
-                 input_weight: float = 0.0, robust_pairs: int = 0,
+                 input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
+                 robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -365,6 +376,18 @@ class SelfTuningRegulator:
             observation_noise = as_nonnegative("observation_noise", observation_noise, plant.n)
         self.observation_noise = observation_noise
         self.input_weight = nonnegative_float("input_weight", input_weight)
+        self.model_ensemble = nonnegative_float("model_ensemble", model_ensemble)
+        if self.model_ensemble >= 1:
+            raise ValueError(f"model_ensemble must be in [0, 1), got {model_ensemble!r}")
+        if isinstance(ensemble_states, str):
+            if ensemble_states != "auto":
+                raise ValueError(f"ensemble_states must be 'auto' or state indices, got {ensemble_states!r}")
+            ensemble_states = np.asarray(plant.angle_indices, dtype=int) + 1
+        self.ensemble_states = np.asarray(ensemble_states, dtype=int).ravel()
+        if self.ensemble_states.size and (self.ensemble_states.min() < 0 or self.ensemble_states.max() >= plant.n):
+            raise ValueError(f"ensemble_states must be among the {plant.n} states, got {self.ensemble_states.tolist()}")
+        if self.model_ensemble and not self.ensemble_states.size:
+            raise ValueError("model_ensemble needs ensemble_states: a plant without angles needs explicit states")
         self.robust_pairs = positive_int("robust_pairs", robust_pairs, minimum=0)
         if not (np.isfinite(robust_std) and robust_std > 0):
             raise ValueError(f"robust_std must be positive, got {robust_std}")
@@ -525,7 +548,7 @@ class SelfTuningRegulator:
             fallback = True
         else:
             self._policy, predicted = result.policy, result.value / self.H
-            if self.input_weight:  # the state cost alone, comparable with the realised cost
+            if self.input_weight or self.model_ensemble:  # the GP's state cost, comparable with the realised
                 predicted = long_term_cost(self._policy, self.model, self.model_reference, self.cost, mean0, cov0,
                                            self.H, obs_noise_var=self.obs_noise_var) / self.H
         return predicted, t_gp, result, fallback
@@ -564,6 +587,17 @@ class SelfTuningRegulator:
             raise RuntimeError("observation_noise='model' needs the GP model: call fit() first")
         return np.asarray(self.model.noise_var, dtype=float)
 
+    @property
+    def delta_scales(self) -> np.ndarray | None:
+        """The increment scales ``[3, n]`` of the model ensemble (rows: the GP, ``1 - eps`` and ``1 + eps`` on the
+        ``ensemble_states``), or ``None`` without ``model_ensemble``."""
+        if not self.model_ensemble:
+            return None
+        rows = np.ones((3, self.plant.n))
+        rows[1, self.ensemble_states] -= self.model_ensemble
+        rows[2, self.ensemble_states] += self.model_ensemble
+        return rows
+
     def perturbations(self, n_params: int, rng: np.random.Generator) -> np.ndarray | None:
         """Relative parameter perturbations ``[2 * robust_pairs, n_params]`` of one robust policy search.
 
@@ -586,15 +620,17 @@ class SelfTuningRegulator:
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
         perturbations = self.perturbations(self._policy.params.size, rng)
-        obs_noise_var = self.obs_noise_var
+        obs_noise_var, delta_scales = self.obs_noise_var, self.delta_scales
         starts = [self._policy]
         candidates = self.model_lq_policies()
         if candidates:
             values = []
             for p in candidates:
                 try:
-                    values.append(long_term_cost(p, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
-                                                 obs_noise_var=obs_noise_var, input_weight=self.input_weight))
+                    values.append(np.mean([long_term_cost(p, self.model, self.model_reference, self.cost, mean0,
+                                                          cov0, self.H, obs_noise_var=obs_noise_var,
+                                                          input_weight=self.input_weight, delta_scale=d)
+                                           for d in ([None] if delta_scales is None else delta_scales)]))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
@@ -605,7 +641,8 @@ class SelfTuningRegulator:
                 result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
                                          maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
                                          perturbations=perturbations, obs_noise_var=obs_noise_var,
-                                         input_weight=self.input_weight, progress=self.progress)
+                                         input_weight=self.input_weight, delta_scales=delta_scales,
+                                         progress=self.progress)
             except FloatingPointError as exc:
                 warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)

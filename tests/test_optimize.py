@@ -88,6 +88,30 @@ def test_robust_objective_is_the_mean_over_perturbed_parameters(setup):
     np.testing.assert_allclose(zero.policy.params, plain.policy.params, rtol=1e-7, atol=1e-9)
 
 
+def test_ensemble_objective_is_the_mean_over_scaled_models(setup):
+    plant, ref, model, mean0, cov0 = setup
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), HR, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    policy = LinearPolicy.from_lq(lq)
+    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    rows = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.9], [1.0, 1.0, 1.0, 1.1]])
+    result = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=10, restarts=0, delta_scales=rows)
+
+    def ensemble(th):
+        return np.mean([long_term_cost(policy.with_params(th), model, ref, cost, mean0, cov0, H, delta_scale=d)
+                        for d in rows])
+
+    assert result.initial_value == pytest.approx(ensemble(policy.params), rel=1e-12)
+    assert result.value == pytest.approx(ensemble(result.policy.params), rel=1e-12)
+    assert result.value < result.initial_value
+    assert abs(long_term_cost(policy, model, ref, cost, mean0, cov0, H, delta_scale=rows[2]) -
+               long_term_cost(policy, model, ref, cost, mean0, cov0, H)) > 1e-4      # the models differ
+    for bad in (np.ones(4), -rows, np.ones((0, 4))):
+        with pytest.raises(ValueError, match="delta_scales"):
+            optimize_policy(policy, model, ref, cost, mean0, cov0, H, restarts=0, delta_scales=bad)
+
+
 def test_bad_arguments(setup):
     plant, ref, model, mean0, cov0 = setup
     policy = LinearPolicy.random(5, 1, plant.u_max, np.random.default_rng(0), 0.1)

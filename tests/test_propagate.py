@@ -245,11 +245,32 @@ def test_input_weight_adds_the_expected_input_energy(problem, kind, obs_var):
     assert long_term_cost(policy, gp, ref, cost, mean, cov, H, obs_noise_var=obs_var, input_weight=0.0) == v0
 
 
-@pytest.mark.parametrize("kind, obs_var, rho", [("linear", None, 0.0), ("quadratic", None, 0.0),
-                                                ("saturated", None, 0.0), ("saturated-quadratic", None, 0.0),
-                                                ("quadratic", OBS_VAR, 0.0), ("saturated", OBS_VAR, 0.0),
-                                                ("linear", None, 0.2), ("saturated", OBS_VAR, 0.2)])
-def test_gradient_against_central_differences(problem, kind, obs_var, rho):
+def test_scaled_increments_are_the_gp_of_scaled_targets(problem):
+    """``delta_scale = d`` is the model ``x' = x + d * Delta + w``: the same step as a GP trained on targets scaled
+    by ``d`` (signal and noise std scaled alike, so its posterior is ``d`` times the original's), up to that
+    GP's scaled process noise. A scale of ones is the GP itself."""
+    gp, ref, mean, cov = problem
+    policy = make_policy("quadratic", np.random.default_rng(6))
+    d = np.array([0.9, 1.2])
+    scaled = GPModel(gp.X, gp.Y * d, lengthscales=gp.lengthscales, signal_std=gp.signal_std * d,
+                     noise_std=gp.noise_std * d)
+    m_d, S_d = one_step(policy, gp, ref, mean, cov, delta_scale=d)
+    m_s, S_s = one_step(policy, scaled, ref, mean, cov)
+    np.testing.assert_allclose(m_d, m_s, rtol=1e-10, atol=1e-12)
+    S_s = S_s - np.pad(np.diag((d**2 - 1) * gp.noise_std**2), (0, Q_DIM - N_STATE))
+    np.testing.assert_allclose(S_d, S_s, rtol=1e-9, atol=1e-12)
+    m1, S1 = one_step(policy, gp, ref, mean, cov)
+    assert np.abs(m_d - m1).max() > 1e-3
+    m_ones, S_ones = one_step(policy, gp, ref, mean, cov, delta_scale=np.ones(N_STATE))
+    np.testing.assert_allclose(m_ones, m1, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(S_ones, S1, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind, obs_var, rho, delta", [
+    ("linear", None, 0.0, None), ("quadratic", None, 0.0, None), ("saturated", None, 0.0, None),
+    ("saturated-quadratic", None, 0.0, None), ("quadratic", OBS_VAR, 0.0, None), ("saturated", OBS_VAR, 0.0, None),
+    ("linear", None, 0.2, None), ("saturated", OBS_VAR, 0.2, None), ("quadratic", None, 0.0, [0.9, 1.1])])
+def test_gradient_against_central_differences(problem, kind, obs_var, rho, delta):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(2)
     policy = make_policy(kind, rng)
@@ -258,7 +279,7 @@ def test_gradient_against_central_differences(problem, kind, obs_var, rho):
 
     def V(pol, grad=False):
         return long_term_cost(pol, gp, ref, cost, mean, cov, H, grad=grad, obs_noise_var=obs_var,
-                              input_weight=rho)
+                              input_weight=rho, delta_scale=delta)
 
     value, grad = V(policy, grad=True)
     theta = policy.params
@@ -294,3 +315,6 @@ def test_bad_inputs_raise(problem):
     for bad in (-0.1, np.nan, np.inf, [0.1, 0.2], True):
         with pytest.raises(ValueError, match="input_weight must be"):
             long_term_cost(policy, gp, ref, cost, mean, cov, 5, input_weight=bad)
+    for bad in ([1.0, -0.1], [1.0, np.nan], [1.0, 1.0, 1.0]):
+        with pytest.raises(ValueError, match="delta_scale must"):
+            long_term_cost(policy, gp, ref, cost, mean, cov, 5, delta_scale=bad)

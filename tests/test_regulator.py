@@ -315,6 +315,28 @@ def test_input_weight_trades_cost_for_input_energy(problem):
             SelfTuningRegulator(plant, ref, 1, input_weight=bad)
 
 
+def test_model_ensemble_settings(problem):
+    """The ensemble's increment scales: the GP, and 1 -+ eps on the rate of each angle (the pole's thetadot)."""
+    plant, ref = problem
+    assert SelfTuningRegulator(plant, ref, 1).delta_scales is None
+    np.testing.assert_array_equal(SelfTuningRegulator(plant, ref, 1, model_ensemble=0.05).delta_scales,
+                                  [[1, 1, 1, 1], [1, 1, 1, 0.95], [1, 1, 1, 1.05]])
+    np.testing.assert_array_equal(SelfTuningRegulator(plant, ref, 1, model_ensemble=0.1,
+                                                      ensemble_states=[1, 3]).delta_scales,
+                                  [[1, 1, 1, 1], [1, 0.9, 1, 0.9], [1, 1.1, 1, 1.1]])
+    motor = Plant.from_ode(lambda x, u: ca.vertcat(x[1], u[0] - x[1]), n=2, m=1, dt=0.1, u_max=1.0,
+                           tracking_output=[1, 0])
+    motor_ref = LinearReference.first_order(0.9, 0.5, cart_position_map(2))
+    with pytest.raises(ValueError, match="explicit states"):
+        SelfTuningRegulator(motor, motor_ref, 1, cost="quadratic-form", model_ensemble=0.05)
+    assert SelfTuningRegulator(motor, motor_ref, 1, cost="quadratic-form", model_ensemble=0.05,
+                               ensemble_states=[1]).delta_scales.shape == (3, 2)
+    for bad in ({"model_ensemble": -0.1}, {"model_ensemble": 1.0}, {"model_ensemble": 0.1, "ensemble_states": [4]},
+                {"ensemble_states": "rates"}):
+        with pytest.raises(ValueError, match="model_ensemble|ensemble_states"):
+            SelfTuningRegulator(plant, ref, 1, **bad)
+
+
 def test_observation_noise_settings(problem):
     """The noise on the state the policy sees in the propagation: none by default, stds, or the GP's."""
     plant, ref = problem
