@@ -35,13 +35,17 @@ def setup():
     return plant, ref, model, mean0, cov0
 
 
-def test_lq_warm_start_is_improved(setup):
-    plant, ref, model, mean0, cov0 = setup
+def lq_start(plant, ref):
+    """The sine image of the plant's LQ tracker (R = 1e-2) and the tip cost: a policy-search start that works."""
     c = plant.tracking_output
     lq = design_lq_tracker(plant.linearize(), HR, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
                            u_max=plant.u_max)
-    policy = LinearPolicy.from_lq(lq)
-    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    return LinearPolicy.from_lq(lq), TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+
+
+def test_lq_warm_start_is_improved(setup):
+    plant, ref, model, mean0, cov0 = setup
+    policy, cost = lq_start(plant, ref)
     result = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=30, restarts=0)
     assert result.value < result.initial_value - 1e-3
     assert result.value == pytest.approx(long_term_cost(result.policy, model, ref, cost, mean0, cov0, H))
@@ -65,11 +69,7 @@ def test_random_start_is_improved_and_restarts_keep_the_best(setup, kind):
 
 def test_robust_objective_is_the_mean_over_perturbed_parameters(setup):
     plant, ref, model, mean0, cov0 = setup
-    c = plant.tracking_output
-    lq = design_lq_tracker(plant.linearize(), HR, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
-                           u_max=plant.u_max)
-    policy = LinearPolicy.from_lq(lq)
-    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    policy, cost = lq_start(plant, ref)
     theta = policy.params
     eps = 0.15 * np.random.default_rng(2).standard_normal((1, theta.size))
     eps = np.vstack([eps, -eps])
@@ -90,11 +90,7 @@ def test_robust_objective_is_the_mean_over_perturbed_parameters(setup):
 
 def test_ensemble_objective_is_the_mean_over_scaled_models(setup):
     plant, ref, model, mean0, cov0 = setup
-    c = plant.tracking_output
-    lq = design_lq_tracker(plant.linearize(), HR, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
-                           u_max=plant.u_max)
-    policy = LinearPolicy.from_lq(lq)
-    cost = TipTrackingCost.for_plant(plant, ref.augment(HR).C_r)
+    policy, cost = lq_start(plant, ref)
     rows = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.9], [1.0, 1.0, 1.0, 1.1]])
     result = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=10, restarts=0, delta_scales=rows)
 
