@@ -45,6 +45,7 @@ gain of :math:`(A, B, Q, R)` and does not depend on ``Hr``; the preview block is
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -583,7 +584,7 @@ class LQSweep:
     mean, stderr : ndarray [k]
         Mean and standard error of the average stage cost over the sampled references.
     best : int
-        Index of the lowest mean cost.
+        Index of the lowest mean cost (with ``avoid_falls``, among the weights that drop no pole).
     Hr : int
     horizon : int or None
     trackers : list of LQTracker
@@ -612,7 +613,7 @@ class LQSweep:
 
     @property
     def best_R(self) -> float:
-        """Input weight with the lowest evaluated cost."""
+        """Input weight of the chosen tracker (the lowest evaluated cost, or the lowest without a fall)."""
         return float(self.R[self.best])
 
     @property
@@ -638,7 +639,9 @@ class LQSweep:
 def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: object = None, *,
                     horizon: int | None = None, n_trajectories: int = 20, T: int | None = None,
                     rng: np.random.Generator, pad_Hr: int | None = None, x0_std: float = 0.1,
-                    progress: bool = False, model: control.StateSpace | None = None) -> tuple[LQTracker, LQSweep]:
+                    progress: bool = False, model: control.StateSpace | None = None,
+                    observer: Callable[[], Any] | None = None,
+                    measurement_std: float | None = None, avoid_falls: bool = False) -> tuple[Any, LQSweep]:
     r"""The paper's "best LQ controller": sweep the input weight and keep the best on the true plant.
 
     For every ``R`` in ``R_grid`` an LQ tracker is designed on ``plant.linearize()`` (or ``model``) with
@@ -678,15 +681,43 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     model : control.StateSpace, optional
         Discrete linear model to design on in place of ``plant.linearize()``, for example a learned
         ``DynamicsModel.linearize()``; the trackers are still evaluated on ``plant``.
+    observer : callable, optional
+        ``observer() -> KalmanObserver | UnscentedObserver``, a fresh observer per call: tune for output
+        feedback. Every design then runs as ``OutputFeedback(tracker, observer())`` on the measurement
+        ``y = C_y x + v`` of the observer's ``C_y`` (:func:`~gptrack_ctrl.simulate.simulate`), so the weight
+        is chosen with the estimator in the loop (on the cart-pole, the estimated velocities favour a larger
+        ``R`` than the full state does).
+    measurement_std : float, optional
+        The std of ``v`` in those rollouts (``plant.noise_std`` when omitted); only with ``observer``.
+    avoid_falls : bool
+        Keep the lowest-cost weight among those that never drop the pole on the sampled references (all
+        weights when each one drops it somewhere). By default the lowest mean cost wins, which can be a
+        weight at the edge of a cliff with one fall among the references.
 
     Returns
     -------
-    tracker : LQTracker
-        The best tracker.
+    tracker : LQTracker or OutputFeedback
+        The best tracker; with ``observer``, the best tracker on a fresh observer.
     sweep : LQSweep
-        Every weight's cost (prints as Markdown).
+        Every weight's cost (prints as Markdown); its ``trackers`` are the state-feedback designs.
+
+    Examples
+    --------
+    Tuned with an unscented Kalman filter on the measured cart position and pole angle:
+
+    >>> import numpy as np
+    >>> from gptrack_ctrl import CartPole, LinearReference, UnscentedObserver, cart_position_map
+    >>> plant = CartPole()
+    >>> ref = LinearReference.first_order(0.98, plant.l, cart_position_map(plant.n))
+    >>> ukf = lambda: UnscentedObserver(plant.step, [[1, 0, 0, 0], [0, 0, 1, 0]], measurement_std=0.01,
+    ...                                 angles=plant.angle_indices)
+    >>> ctrl, sweep = tune_lq_tracker(plant, ref, 3, [3e-3, 1e-2], horizon=20, n_trajectories=2, T=20,
+    ...                               rng=np.random.default_rng(0), observer=ukf, measurement_std=0.01)
+    >>> type(ctrl).__name__, ctrl.controller.R.shape
+    ('OutputFeedback', (1, 1))
     """
-    from .simulate import ZeroController, evaluate  # simulate sits above lq (it runs any controller)
+    from .estimate import OutputFeedback  # estimate and simulate sit above lq (they wrap and run any controller)
+    from .simulate import ZeroController, evaluate
 
     R_grid = np.logspace(-4, 0, 17) if R_grid is None else np.asarray(R_grid, dtype=float).ravel()
     R_grid = as_array("R_grid", R_grid, (None,))
@@ -700,13 +731,23 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     Q = np.outer(c, c)
     trackers = [design_lq_tracker(sys, Hr, Q=Q, R=r, reference=reference, horizon=horizon, u_max=plant.u_max)
                 for r in R_grid]
+    if observer is None and measurement_std is not None:
+        raise ValueError("measurement_std is the noise of an observer's measurement: give observer too")
+    if observer is not None and not callable(observer):
+        raise TypeError(f"observer must be a factory, observer() -> KalmanObserver or UnscentedObserver, got "
+                        f"{type(observer).__name__}")
+    controllers = [t if observer is None else OutputFeedback(t, observer()) for t in trackers]
+    C_y = None if observer is None else controllers[0].observer.C_y
     zero_Hr = Hr if pad_Hr is None else max(Hr, positive_int("pad_Hr", pad_Hr))
-    named: dict[str, object] = {f"LQ R={r:.3g} #{i}": t for i, (r, t) in enumerate(zip(R_grid, trackers))}
+    named: dict[str, object] = {f"LQ R={r:.3g} #{i}": c for i, (r, c) in enumerate(zip(R_grid, controllers))}
     named["zero"] = ZeroController(plant.m, zero_Hr)
-    table = evaluate(named, plant, reference, n_trajectories, T, rng, x0_std=x0_std, progress=progress)
+    table = evaluate(named, plant, reference, n_trajectories, T, rng, x0_std=x0_std, progress=progress,
+                     measurement=C_y, measurement_std=measurement_std)
     mean, stderr = np.asarray(table.mean), np.asarray(table.stderr)
-    best = int(np.argmin(mean[:-1]))
+    kept = ~table.fell[:-1].any(axis=1) if avoid_falls else np.ones(R_grid.size, dtype=bool)
+    kept = kept if kept.any() else np.ones(R_grid.size, dtype=bool)
+    best = int(np.flatnonzero(kept)[np.argmin(mean[:-1][kept])])
     sweep = LQSweep(R_grid.copy(), mean[:-1], stderr[:-1], best, Hr, horizon, trackers, table,
                     float(mean[-1]), float(stderr[-1]))
-    return trackers[best], sweep
+    return controllers[best], sweep
 

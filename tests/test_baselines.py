@@ -168,3 +168,28 @@ def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(c
     assert float(warned(theta)[0]) - float(plain(theta)[0]) == pytest.approx(penalty, rel=1e-6)
     with pytest.raises(ValueError, match="angle_margin"):
         ceiling.rollout_objective(plant, reference.S, "linear", Hr, rollouts, 2.0, weight)
+
+
+def test_output_feedback_runs_end_to_end_at_a_tiny_size_and_scores_each_pair_against_itself(tmp_path):
+    sys.path.insert(0, str(BASELINES))
+    try:
+        import output_feedback
+    finally:
+        sys.path.remove(str(BASELINES))
+    assert output_feedback.main(["--no-learned", "--n-eval", "2", "--seconds", "1.5", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "output_feedback_cartpole.json").read_text())
+    pairs = [r["pair"] for r in result["rows"]]
+    assert pairs[:2] == ["LQ + KF", "LQ + UKF"] and len(pairs) == 4
+    assert pairs[2].startswith("LQ re-tuned (R=") and pairs[2].endswith(") + KF") and pairs[3].endswith(") + UKF")
+    best = result["rows"][0]["full_state"]
+    assert result["rows"][1]["full_state"] == best  # the same full-state tracker
+    for r in result["rows"]:
+        assert r["ratio"] == pytest.approx(r["output_feedback"] / r["full_state"], rel=1e-12)
+        assert r["vs_best_lq"] == pytest.approx(r["output_feedback"] / best, rel=1e-12)
+    kf = result["retuned_R"]["KF"]
+    assert kf["process_std"] in output_feedback.KF_PROCESS_STDS and kf["R"] in output_feedback.PROTOCOL[
+        "cartpole"]["retune_grid"]
+    rank = {ps: (falls > 0, kf["tuning_costs"][ps]) for ps, falls in kf["tuning_falls"].items()}
+    assert set(rank) == {str(ps) for ps in output_feedback.KF_PROCESS_STDS}
+    assert rank[str(kf["process_std"])] == min(rank.values())  # no fall first, then the lowest cost
+    assert "| / best LQ |" in (tmp_path / "output_feedback_cartpole.md").read_text()

@@ -521,6 +521,51 @@ def test_tune_scores_each_weight_from_the_initial_spread_it_is_given(cartpole, f
     assert not np.allclose(wide.mean, sweep.mean)
 
 
+def test_tune_with_an_observer_scores_every_weight_with_the_estimator_in_the_loop(cartpole, first_order):
+    """``observer=``: each design runs as OutputFeedback on the measurement; the best comes back wrapped."""
+    from gptrack_ctrl.estimate import KalmanObserver, OutputFeedback
+    from gptrack_ctrl.simulate import evaluate
+
+    C_y = np.eye(4)[[0, 2]]
+
+    def kf() -> KalmanObserver:
+        return KalmanObserver(cartpole.linearize(), C_y, measurement_std=0.01)
+
+    grid = [3e-3, 1e-1]
+    best, sweep = tune_lq_tracker(cartpole, first_order, 2, grid, horizon=20, n_trajectories=2, T=40,
+                                  rng=np.random.default_rng(3), observer=kf, measurement_std=0.02)
+    assert isinstance(best, OutputFeedback) and best.controller is sweep.trackers[sweep.best]
+    assert isinstance(best.observer, KalmanObserver) and best.Hr == 2
+    wrapped = {f"R={r}": OutputFeedback(t, kf()) for r, t in zip(grid, sweep.trackers)}
+    table = evaluate(wrapped, cartpole, first_order, 2, 40, np.random.default_rng(3), measurement=C_y,
+                     measurement_std=0.02)
+    np.testing.assert_allclose(sweep.mean, table.mean, rtol=1e-12)
+    _, full = tune_lq_tracker(cartpole, first_order, 2, grid, horizon=20, n_trajectories=2, T=40,
+                              rng=np.random.default_rng(3))
+    assert not np.allclose(full.mean, sweep.mean)  # the estimate costs something
+    with pytest.raises(ValueError, match="observer"):
+        tune_lq_tracker(cartpole, first_order, 2, grid, rng=np.random.default_rng(3), measurement_std=0.01)
+    with pytest.raises(TypeError, match="factory"):
+        tune_lq_tracker(cartpole, first_order, 2, grid, rng=np.random.default_rng(3), observer=kf())
+
+
+def test_tune_avoiding_falls_keeps_the_cheapest_weight_that_never_drops_the_pole(cartpole, first_order):
+    grid = [3e-4, 1e-3, 1e-2, 1e-1]
+    kwargs = {"horizon": 20, "n_trajectories": 3, "T": 60}
+    _, plain = tune_lq_tracker(cartpole, first_order, 2, grid, rng=np.random.default_rng(2), **kwargs)
+    best, safe = tune_lq_tracker(cartpole, first_order, 2, grid, rng=np.random.default_rng(2), avoid_falls=True,
+                                 **kwargs)
+    np.testing.assert_array_equal(plain.mean, safe.mean)  # the same rollouts, another choice rule
+    assert plain.falls[0] > 0 and (plain.falls == 0).any()
+    no_fall = np.flatnonzero(safe.falls == 0)
+    assert safe.best == no_fall[np.argmin(safe.mean[no_fall])] and best is safe.trackers[safe.best]
+    assert plain.best == int(np.argmin(plain.mean))
+    # when every weight drops the pole somewhere, the cheapest wins
+    _, worst = tune_lq_tracker(cartpole, first_order, 2, grid[:1], rng=np.random.default_rng(2), avoid_falls=True,
+                               **kwargs)
+    assert worst.falls[0] > 0 and worst.best == 0
+
+
 def test_tune_designs_on_the_model_it_is_given_and_scores_on_the_plant(cartpole, first_order):
     """``model=``: every tracker is the design on that linear model; the costs are still the plant's."""
     from gptrack_ctrl.simulate import evaluate
