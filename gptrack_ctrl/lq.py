@@ -749,5 +749,5 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     best = int(np.flatnonzero(kept)[np.argmin(mean[:-1][kept])])
     sweep = LQSweep(R_grid.copy(), mean[:-1], stderr[:-1], best, Hr, horizon, trackers, table,
                     float(mean[-1]), float(stderr[-1]))
-    return controllers[best], sweep
+    return (trackers[best] if observer is None else OutputFeedback(trackers[best], observer())), sweep
 

@@ -536,6 +536,7 @@ def test_tune_with_an_observer_scores_every_weight_with_the_estimator_in_the_loo
                                   rng=np.random.default_rng(3), observer=kf, measurement_std=0.02)
     assert isinstance(best, OutputFeedback) and best.controller is sweep.trackers[sweep.best]
     assert isinstance(best.observer, KalmanObserver) and best.Hr == 2
+    np.testing.assert_array_equal(best.estimate, np.zeros(4))  # a fresh observer, at its initial belief
     wrapped = {f"R={r}": OutputFeedback(t, kf()) for r, t in zip(grid, sweep.trackers)}
     table = evaluate(wrapped, cartpole, first_order, 2, 40, np.random.default_rng(3), measurement=C_y,
                      measurement_std=0.02)
