@@ -62,6 +62,14 @@ def as_nonnegative(name: str, value: object, size: int) -> np.ndarray:
     return arr
 
 
+def state_indices(name: str, value: object, n: int) -> np.ndarray:
+    """Return distinct state indices in ``[0, n)`` as a sorted int vector (empty allowed)."""
+    idx = np.asarray(value, dtype=int).ravel()
+    if idx.size and (idx.min() < 0 or idx.max() >= n or np.unique(idx).size != idx.size):
+        raise ValueError(f"{name} must be distinct indices in [0, {n}), got {idx.tolist()}")
+    return np.sort(idx)
+
+
 def nonnegative_float(name: str, value: object) -> float:
     """Return a finite, non-negative scalar as a float."""
     if np.ndim(value) != 0 or isinstance(value, bool):

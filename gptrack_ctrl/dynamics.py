@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
-from ._checks import as_array, as_vector
+from ._checks import as_array, as_vector, state_indices
 from ._numpy_api import float64
 from .gp import DEFAULT_BUCKET, GPFactors, GPModel, predict_latent
 
@@ -238,9 +238,7 @@ def _state_inputs(state_inputs: Sequence[int] | None, n: int) -> np.ndarray:
     idx = np.asarray(state_inputs)
     if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
         raise ValueError(f"state_inputs must be a non-empty sequence of state indices, got {state_inputs!r}")
-    if idx.min() < 0 or idx.max() >= n or len(set(idx.tolist())) != idx.size:
-        raise ValueError(f"state_inputs must be distinct indices in [0, {n}), got {idx.tolist()}")
-    return np.sort(idx)
+    return state_indices("state_inputs", idx, n)
 
 
 def _gp_columns(state_inputs: np.ndarray, n: int, m: int) -> np.ndarray:

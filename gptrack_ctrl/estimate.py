@@ -32,7 +32,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from . import _io
-from ._checks import as_array, as_vector, is_sample_period, output_matrix, positive_std
+from ._checks import as_array, as_vector, is_sample_period, output_matrix, positive_std, state_indices
 from .dynamics import DynamicsModel
 
 __all__ = ["KalmanObserver", "OutputFeedback", "UnscentedObserver"]
@@ -216,10 +216,7 @@ class UnscentedObserver(_Observer):
         C = as_array("C_y", C_y)
         n = C.shape[-1] if C.ndim in (1, 2) else 0
         super().__init__(C, n, measurement_std, process_std, x0_std)
-        angles = np.asarray(angles, dtype=int).ravel()
-        if angles.size and (angles.min() < 0 or angles.max() >= n or len(set(angles.tolist())) != angles.size):
-            raise ValueError(f"angles must be distinct state indices in [0, {n}), got {angles.tolist()}")
-        self.step, self.angles = step, np.sort(angles)
+        self.step, self.angles = step, state_indices("angles", angles, n)
         unit = (np.count_nonzero(self.C_y, axis=1) == 1) & np.isclose(self.C_y.max(axis=1), 1.0)
         self.output_angles = np.array([i for i in range(self.n_y)
                                        if unit[i] and int(np.argmax(self.C_y[i])) in self.angles], dtype=int)

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import _io
-from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, nonnegative_float, positive_int
+from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, nonnegative_float, positive_int, state_indices
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
@@ -383,9 +383,7 @@ class SelfTuningRegulator:
             if ensemble_states != "auto":
                 raise ValueError(f"ensemble_states must be 'auto' or state indices, got {ensemble_states!r}")
             ensemble_states = np.asarray(plant.angle_indices, dtype=int) + 1
-        self.ensemble_states = np.asarray(ensemble_states, dtype=int).ravel()
-        if self.ensemble_states.size and (self.ensemble_states.min() < 0 or self.ensemble_states.max() >= plant.n):
-            raise ValueError(f"ensemble_states must be among the {plant.n} states, got {self.ensemble_states.tolist()}")
+        self.ensemble_states = state_indices("ensemble_states", ensemble_states, plant.n)
         if self.model_ensemble and not self.ensemble_states.size:
             raise ValueError("model_ensemble needs ensemble_states: a plant without angles needs explicit states")
         self.robust_pairs = positive_int("robust_pairs", robust_pairs, minimum=0)
