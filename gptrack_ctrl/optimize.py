@@ -47,6 +47,20 @@ class OptimizationResult:
     seconds: float = 0.0
 
 
+def ensemble_costs(policy: Policy, model: Any, reference: LinearReference, cost: StageCost, mean0: object,
+                   cov0: object, H: int, delta_scales: object = None, *, grad: bool = False,
+                   **options: Any) -> list[Any]:
+    """:func:`~gptrack_ctrl.propagate.long_term_cost` on each model of an ensemble, in row order.
+
+    ``delta_scales`` [S, n] are the increment scales of the models (``None``: the GP alone); ``grad`` and
+    ``options`` (``obs_noise_var``, ``input_weight``) as for ``long_term_cost``. Returns one value, or one
+    ``(value, gradient)`` pair, per model.
+    """
+    rows = [None] if delta_scales is None else list(delta_scales)
+    return [long_term_cost(policy, model, reference, cost, mean0, cov0, H, grad=grad, delta_scale=d, **options)
+            for d in rows]
+
+
 def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
@@ -122,22 +136,20 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
         if eps.ndim != 2 or eps.shape[1] != theta0.size or not np.all(np.isfinite(eps)):
             raise ValueError(f"perturbations must be finite [P, {theta0.size}], got shape {list(eps.shape)}")
         scales = np.vstack([scales, 1.0 + eps])
-    models: list[np.ndarray | None] = [None]
     if delta_scales is not None:
         d = np.asarray(delta_scales, dtype=float)
         if d.ndim != 2 or not d.shape[0] or not np.all(np.isfinite(d)) or np.any(d < 0):
             raise ValueError(f"delta_scales must be finite, non-negative [S, n], got {delta_scales!r}")
-        models = list(d)
+        delta_scales = d
 
     def objective(theta: np.ndarray, grad: bool) -> float | tuple[float, np.ndarray]:
         """Mean of the expected costs (and gradients) over the nominal and perturbed parameters and over the
         models of the ensemble."""
         values, grads = [], []
         for scale in scales:
-            for delta_scale in models:
-                out = long_term_cost(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
-                                     grad=grad, obs_noise_var=obs_noise_var, input_weight=input_weight,
-                                     delta_scale=delta_scale)
+            for out in ensemble_costs(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
+                                      delta_scales, grad=grad, obs_noise_var=obs_noise_var,
+                                      input_weight=input_weight):
                 values.append(out[0] if grad else out)
                 if grad:
                     grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)

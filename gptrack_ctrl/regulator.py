@@ -22,7 +22,7 @@ from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
 from .lq import LQTracker, design_lq_tracker
-from .optimize import OptimizationResult, PolicyOptimizationWarning, optimize_policy
+from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     POLICY_TYPES,
@@ -625,10 +625,9 @@ class SelfTuningRegulator:
             values = []
             for p in candidates:
                 try:
-                    values.append(np.mean([long_term_cost(p, self.model, self.model_reference, self.cost, mean0,
-                                                          cov0, self.H, obs_noise_var=obs_noise_var,
-                                                          input_weight=self.input_weight, delta_scale=d)
-                                           for d in ([None] if delta_scales is None else delta_scales)]))
+                    values.append(np.mean(ensemble_costs(p, self.model, self.model_reference, self.cost, mean0, cov0,
+                                                         self.H, delta_scales, obs_noise_var=obs_noise_var,
+                                                         input_weight=self.input_weight)))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
