@@ -168,9 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                 observer=lambda kind=kind, ps=ps: observer(plant, C_y, kind, x0_std, ps),
                 measurement_std=MEASUREMENT_STD, avoid_falls=True) for ps in process_stds]
             # the cheapest choice without a fall on the tuning references, as within each sweep
-            k = min(range(len(tunings)), key=lambda i: (bool(tunings[i][1].falls[tunings[i][1].best]),
-                                                        tunings[i][1].best_cost))
-            (tuned, tuning), ps = tunings[k], process_stds[k]
+            (tuned, tuning), ps = min(zip(tunings, process_stds),
+                                      key=lambda pair: (pair[0][1].falls[pair[0][1].best] > 0, pair[0][1].best_cost))
             retuned[kind] = {"R": tuning.best_R, "process_std": ps,
                              "tuning_costs": {str(p): t.best_cost for p, (_, t) in zip(process_stds, tunings)},
                              "tuning_falls": {str(p): int(t.falls[t.best]) for p, (_, t) in zip(process_stds, tunings)}}
