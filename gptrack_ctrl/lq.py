@@ -729,13 +729,13 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     sys = plant.linearize() if model is None else model
     c = np.asarray(plant.tracking_output, dtype=float)
     Q = np.outer(c, c)
-    trackers = [design_lq_tracker(sys, Hr, Q=Q, R=r, reference=reference, horizon=horizon, u_max=plant.u_max)
-                for r in R_grid]
     if observer is None and measurement_std is not None:
         raise ValueError("measurement_std is the noise of an observer's measurement: give observer too")
     if observer is not None and not callable(observer):
         raise TypeError(f"observer must be a factory, observer() -> KalmanObserver or UnscentedObserver, got "
                         f"{type(observer).__name__}")
+    trackers = [design_lq_tracker(sys, Hr, Q=Q, R=r, reference=reference, horizon=horizon, u_max=plant.u_max)
+                for r in R_grid]
     controllers = [t if observer is None else OutputFeedback(t, observer()) for t in trackers]
     C_y = None if observer is None else controllers[0].observer.C_y
     zero_Hr = Hr if pad_Hr is None else max(Hr, positive_int("pad_Hr", pad_Hr))
@@ -744,7 +744,7 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     table = evaluate(named, plant, reference, n_trajectories, T, rng, x0_std=x0_std, progress=progress,
                      measurement=C_y, measurement_std=measurement_std)
     mean, stderr = np.asarray(table.mean), np.asarray(table.stderr)
-    kept = ~table.fell[:-1].any(axis=1) if avoid_falls else np.ones(R_grid.size, dtype=bool)
+    kept = table.falls[:-1] == 0 if avoid_falls else np.ones(R_grid.size, dtype=bool)
     kept = kept if kept.any() else np.ones(R_grid.size, dtype=bool)
     best = int(np.flatnonzero(kept)[np.argmin(mean[:-1][kept])])
     sweep = LQSweep(R_grid.copy(), mean[:-1], stderr[:-1], best, Hr, horizon, trackers, table,
