@@ -332,7 +332,7 @@ def test_model_ensemble_settings(problem):
     assert SelfTuningRegulator(motor, motor_ref, 1, cost="quadratic-form", model_ensemble=0.05,
                                ensemble_states=[1]).delta_scales.shape == (3, 2)
     for bad in ({"model_ensemble": -0.1}, {"model_ensemble": 1.0}, {"model_ensemble": 0.1, "ensemble_states": [4]},
-                {"ensemble_states": "rates"}):
+                {"ensemble_states": "rates"}, {"ensemble_states": [3, 3]}):
         with pytest.raises(ValueError, match="model_ensemble|ensemble_states"):
             SelfTuningRegulator(plant, ref, 1, **bad)
 
