@@ -38,7 +38,8 @@ trajectory): XLA compiles once per structure and shape (policy kind, ``u_max``, 
 preview sizes, padded GP size) and every number, weights included, is data. No step is
 checkpointed: the GP moments keep no N x N residual (see :mod:`gptrack_ctrl.gp.moments`, "Speed"), so the stored
 residuals are small, and recomputing each step in the reverse pass would only cost time. The data-only pair
-weights of the GP are formed once per call, outside the scan.
+weights of the GP are formed once per model (``GPModel.pair_weights``) and passed in as data: formed inside
+the call, they would add an ``E(E+1)/2 x N x N`` buffer to the call's scratch memory.
 """
 
 from __future__ import annotations
@@ -70,8 +71,9 @@ class Belief(NamedTuple):
 class Problem(NamedTuple):
     """The non-differentiated data of one propagation: GP factors, GP input map, the preview model, the
     variance [q] of the noise on the policy's input (``None``: the policy sees the true augmented state), the
-    weight of the expected input energy in the stage cost (``None``: no input term) and the per-state scale
-    [n] of the GP's predicted increment (``None``: the GP as it is)."""
+    weight of the expected input energy in the stage cost (``None``: no input term), the per-state scale
+    [n] of the GP's predicted increment (``None``: the GP as it is) and the GP's pair weights
+    (``GPModel.pair_weights``; ``None``: formed from the factors in each call)."""
 
     factors: GPFactors
     P: np.ndarray
@@ -80,6 +82,7 @@ class Problem(NamedTuple):
     obs_var: np.ndarray | None = None
     input_weight: np.float64 | None = None
     delta_scale: np.ndarray | None = None
+    weights: jax.Array | None = None
 
 
 def noisy_policy_moments(policy: Policy, mean: jax.Array, cov: jax.Array,
@@ -98,7 +101,7 @@ def noisy_policy_moments(policy: Policy, mean: jax.Array, cov: jax.Array,
     return M, S, cov @ jnp.linalg.solve(cov_v + jitter * jnp.eye(cov_v.shape[0]), C_v)
 
 
-def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: jax.Array | None = None) -> Belief:
+def propagate_step(policy: Policy, belief: Belief, problem: Problem) -> Belief:
     """One step ``p(x_tr_k) -> p(x_tr_{k+1})`` (pure JAX; see the module docstring).
 
     Parameters
@@ -108,10 +111,8 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
     belief : Belief
         ``p(x_tr_k)``.
     problem : Problem
-        Its GP gives the plant state dimension ``n`` (the first ``n`` entries of ``x_tr``).
-    weights : jax.Array, optional
-        ``gptrack_ctrl.gp.pair_weights(problem.factors)``, hoisted out of a loop over steps by the caller
-        (computed here if omitted).
+        Its GP gives the plant state dimension ``n`` (the first ``n`` entries of ``x_tr``); without
+        ``problem.weights`` the GP's pair weights are formed here.
 
     Returns
     -------
@@ -126,7 +127,7 @@ def propagate_step(policy: Policy, belief: Belief, problem: Problem, weights: ja
     m_in = jnp.concatenate([mu[:n], Mu])
     s_in = jnp.concatenate([cov_tr_in[:n], jnp.concatenate([Cu[:n].T, Su], axis=1)], axis=0)
     P = problem.P                                                       # GP input z = P (x, u)
-    M_d, S_d, V_z = gp_moments(problem.factors, P @ m_in, P @ s_in @ P.T, weights)
+    M_d, S_d, V_z = gp_moments(problem.factors, P @ m_in, P @ s_in @ P.T, problem.weights)
     if problem.delta_scale is not None:                                 # Delta -> diag(d) Delta
         d = problem.delta_scale
         M_d, S_d, V_z = d * M_d, d[:, None] * S_d * d[None, :], V_z * d[None, :]
@@ -147,10 +148,11 @@ def _rollout(policy: Policy, cost: StageCost, belief0: Belief, problem: Problem,
              H: int) -> tuple[jax.Array, Belief]:
     """Expected stage costs [H] and the beliefs [H] after each step; with ``problem.input_weight`` each stage
     cost ``k`` also holds ``rho E[u_{k-1}^T u_{k-1}]``."""
-    weights = pair_weights(problem.factors)                             # data only: once, not per step
+    if problem.weights is None:                                         # data only: once, not per step
+        problem = problem._replace(weights=pair_weights(problem.factors))
 
     def body(belief: Belief, _: None) -> tuple[Belief, tuple[jax.Array, Belief]]:
-        nxt = propagate_step(policy, belief, problem, weights)
+        nxt = propagate_step(policy, belief, problem)
         stage = cost.jax_expected(nxt.mean, nxt.cov)
         if problem.input_weight is not None:  # the step's policy moments again: small next to the GP's
             M_u, S_u, _ = noisy_policy_moments(policy, belief.mean, belief.cov, problem.obs_var)
@@ -187,7 +189,7 @@ def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: obj
     weight = None if rho == 0 else np.float64(rho)  # 0: the structure (and program) without the input term
     scale = None if delta_scale is None else as_nonnegative("delta_scale", delta_scale, gp.E)
     return Problem(gp.factors, np.asarray(P, dtype=float), np.asarray(A_r, dtype=float),
-                   np.asarray(B_r, dtype=float), obs_var, weight, scale)
+                   np.asarray(B_r, dtype=float), obs_var, weight, scale, gp.pair_weights)
 
 
 def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,

@@ -98,8 +98,10 @@ def test_ensemble_objective_is_the_mean_over_scaled_models(setup):
         return np.mean([long_term_cost(policy.with_params(th), model, ref, cost, mean0, cov0, H, delta_scale=d)
                         for d in rows])
 
-    assert result.initial_value == pytest.approx(ensemble(policy.params), rel=1e-12)
-    assert result.value == pytest.approx(ensemble(result.policy.params), rel=1e-12)
+    # the search and this check run separately compiled programs (value and gradient, value only): equal up
+    # to rounding, which the covariance's cancellations in the moment matching lift above 1e-12
+    assert result.initial_value == pytest.approx(ensemble(policy.params), rel=1e-10)
+    assert result.value == pytest.approx(ensemble(result.policy.params), rel=1e-10)
     assert result.value < result.initial_value
     assert abs(long_term_cost(policy, model, ref, cost, mean0, cov0, H, delta_scale=rows[2]) -
                long_term_cost(policy, model, ref, cost, mean0, cov0, H)) > 1e-4      # the models differ

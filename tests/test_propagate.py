@@ -5,11 +5,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gptrack_ctrl._numpy_api import float64
 from gptrack_ctrl.costs import SaturatingCost, tracking_cost
 from gptrack_ctrl.dynamics import DynamicsModel
-from gptrack_ctrl.gp import GPModel
+from gptrack_ctrl.gp import GPModel, pair_weights
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy
-from gptrack_ctrl.propagate import long_term_cost, noisy_policy_moments, one_step, predict_trajectory
+from gptrack_ctrl.propagate import (
+    Belief,
+    Problem,
+    long_term_cost,
+    noisy_policy_moments,
+    one_step,
+    predict_trajectory,
+    propagate_step,
+)
 from gptrack_ctrl.reference import LinearReference
 
 N_STATE, N_INPUT, HR = 2, 1, 2
@@ -191,6 +200,22 @@ def test_a_batch_of_start_beliefs_is_the_mean_of_their_costs(problem):
         long_term_cost(policy, gp, ref, cost, np.stack([mean, mean_b]), cov, 5)
     with pytest.raises(ValueError, match="one start belief"):
         predict_trajectory(policy, gp, ref, cost, np.stack([mean, mean_b]), np.stack([cov, cov_b]), 5)
+
+
+def test_the_models_pair_weights_are_kept_and_are_the_propagations_own(problem):
+    gp, ref, mean, cov = problem
+    W = gp.pair_weights
+    assert W is gp.pair_weights                                     # formed once, then kept
+    A_r, B_r, _ = ref.augment(HR)
+    policy = make_policy("quadratic", np.random.default_rng(5))
+    with float64():
+        np.testing.assert_array_equal(np.asarray(W), np.asarray(pair_weights(gp.factors)))
+        given = Problem(gp.factors, np.eye(gp.D), A_r, B_r, weights=W)
+        formed = Problem(gp.factors, np.eye(gp.D), A_r, B_r)        # weights formed inside the step
+        belief = Belief(jnp.asarray(mean), jnp.asarray(cov))
+        a, b = propagate_step(policy, belief, given), propagate_step(policy, belief, formed)
+    np.testing.assert_allclose(np.asarray(a.mean), np.asarray(b.mean), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(a.cov), np.asarray(b.cov), rtol=1e-13, atol=1e-15)
 
 
 def test_predict_trajectory_consistent_with_long_term_cost(problem):

@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -28,7 +29,7 @@ from .factors import (
     padded_size,
 )
 from .kernel import _predict_jit
-from .moments import _moments_jit
+from .moments import _moments_jit, _pair_weights_jit
 from .sparse import compute_sparse_factors, fitc_nlml_per_output
 from .training import (
     GPOptimizationWarning,
@@ -92,6 +93,8 @@ class GPModel:
     signal_std, noise_std : ndarray [E]
     factors : GPFactors
         Padded factors (jnp float64 arrays) for :func:`moments` and :func:`predict_latent`.
+    pair_weights : jax.Array [E(E+1)/2, N, N]
+        :func:`pair_weights` of the factors, formed on first use and kept.
     inducing : ndarray [M, D] or None
         The FITC inducing inputs.
     log_marginal_likelihood : float
@@ -119,6 +122,7 @@ class GPModel:
         self.signal_std = _hyper_array("signal_std", signal_std, self.E, None)
         self.noise_std = _hyper_array("noise_std", noise_std, self.E, None)
         self.inducing = None if inducing is None else as_array("inducing", inducing, (None, self.D)).copy()
+        self._pair_weights: jax.Array | None = None
         if self.inducing is not None and len(self.inducing) < 1:
             raise ValueError("inducing must hold at least one input [M, D]")
         if self.inducing is None:
@@ -174,6 +178,16 @@ class GPModel:
         self.jitter = np.zeros(self.E)
         self.log_marginal_likelihood_per_output = -nlml
         self.log_marginal_likelihood = float(-nlml.sum())
+
+    @property
+    def pair_weights(self) -> jax.Array:
+        """The data-only weights ``beta_a beta_b^T - delta_ab iK_a`` of the moment matching's N x N
+        contractions (:func:`~gptrack_ctrl.gp.pair_weights`), formed on first use and kept: every belief
+        propagation on this model takes them as data instead of forming them per call."""
+        if self._pair_weights is None:
+            with float64():
+                self._pair_weights = _pair_weights_jit(self.factors)
+        return self._pair_weights
 
     @property
     def noise_var(self) -> np.ndarray:

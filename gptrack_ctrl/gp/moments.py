@@ -23,18 +23,19 @@ with :math:`P = \Lambda_a^{-1} + \Lambda_b^{-1}` and :math:`R_s = P^{1/2} s P^{1
 ``s`` may be singular (``s = 0`` gives back :func:`predict_latent`).
 
 Speed
-
+-----
 The E(E+1)/2 output pairs are batched (the small D x D algebra) and looped over for the N x N work, so
 each N x N block stays in cache. The log of ``Q^{ab}`` is ``[x_i, 1] G [x_j, 1]^T + r_i + c_j`` with the
 data-side factor ``[X, 1]`` constant and ``r_i`` absorbed into the small factor: one N x N x (D+1) product.
 The quadratic and trace terms are one reduction ``sum(W^{ab} * Q^{ab})`` with the data-only weights
-``W^{ab} = beta_a beta_b^T - delta_ab iK_a`` (:func:`pair_weights`, computed once per propagation). That
+``W^{ab} = beta_a beta_b^T - delta_ab iK_a`` (:func:`pair_weights`, computed once per model). That
 reduction is a scalar per pair, so its forward pass also forms its small Jacobians (a second
-N x N x (D+1) product) and the reverse pass neither stores nor recomputes an N x N tensor. The training
-set is padded to a bucket of ``N`` with zero-weight points (``beta = 0``, zero rows/columns of ``iK``), so
-growing data does not recompile.
-
-Layers
+N x N x (D+1) product) and the reverse pass neither stores nor recomputes an N x N tensor. Every quadratic
+form ``nu_i^T C nu_i`` of the mean, of ``V`` and of ``r``, ``c`` is expanded around the data mean
+``x_c``: ``<(x_i - x_c)(x_i - x_c)^T, C> - 2 (x_i - x_c)^T C (m - x_c) + (m - x_c)^T C (m - x_c)``, whose
+first factor is data only, so a propagation stores no N x D x D or E x N x D tensor per step for the
+reverse pass. The training set is padded to a bucket of ``N`` with zero-weight points (``beta = 0``, zero
+rows/columns of ``iK``), so growing data does not recompile.
 """
 
 from __future__ import annotations
@@ -147,19 +148,29 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
     E = beta.shape[0]
     s = 0.5 * (s + s.T)
     eye = jnp.eye(D, dtype=s.dtype)
-    nu = X - m                                                            # [N, D]
     il = 1.0 / ell                                                        # [E, D]
+    # the data side, centred at the data mean (data only: loop-invariant in a propagation)
+    xc = jnp.mean(X, axis=0)
+    Xc = X - xc                                                           # [N, D]
+    XX = (Xc[:, :, None] * Xc[:, None, :]).reshape(N, D * D)              # [N, D*D]
+    mc = m - xc
 
-    # ---- mean and input-output covariance: (s + Lambda)^-1 = iL B^-1 iL, B = iL s iL + I
-    inp = nu[None, :, :] * il[:, None, :]                                 # [E, N, D]
+    def quad(C: jax.Array) -> jax.Array:
+        """``nu_i^T C_k nu_i`` [K, N] for ``nu_i = x_i - m`` and ``C`` [K, D, D]."""
+        Cm = jnp.einsum("kde,e->kd", C + jnp.swapaxes(C, 1, 2), mc)       # (C + C^T) (m - x_c)
+        return C.reshape(-1, D * D) @ XX.T - Cm @ Xc.T + 0.5 * (Cm @ mc)[:, None]
+
+    # ---- mean and input-output covariance: C_a = (s + Lambda_a)^-1 = iL B^-1 iL, B = iL s iL + I
     B = il[:, :, None] * s[None] * il[:, None, :] + eye                    # [E, D, D]
     LB = jnp.linalg.cholesky(B)
-    t = jax.scipy.linalg.cho_solve((LB, True), jnp.swapaxes(inp, 1, 2))   # [E, D, N] = B^-1 inp^T
-    lq = jnp.exp(-0.5 * jnp.einsum("end,edn->en", inp, t))                # [E, N]
+    Binv = jax.scipy.linalg.cho_solve((LB, True), jnp.broadcast_to(eye, B.shape))
+    Ca = il[:, :, None] * Binv * il[:, None, :]                           # [E, D, D]
+    lq = jnp.exp(-0.5 * quad(Ca))                                         # [E, N]
     c = sf2 / jnp.prod(jnp.diagonal(LB, axis1=1, axis2=2), axis=-1)       # alpha^2 |B|^-1/2
     lb = lq * beta * c[:, None]                                           # [E, N] = beta_i q_i
     M = jnp.sum(lb, axis=-1)
-    V = jnp.einsum("edn,en->de", t * il[:, :, None], lb)                  # [D, E]
+    # V_a = C_a sum_i beta_ai q_ai nu_i, and sum_i beta_ai q_ai nu_i = lb_a Xc - M_a (m - x_c)
+    V = jnp.einsum("ade,ae->da", Ca, lb @ Xc - M[:, None] * mc[None, :])   # [D, E]
 
     # ---- covariance over the output pairs (a <= b)
     ia, ib = _pairs(E)
@@ -174,18 +185,18 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
     A = iLa[:, :, None] * T * iLb[:, None, :]                             # iLa T iLb (cross term)
     Qa = jax.vmap(jnp.diag)(iLa) - iLa[:, :, None] * T * iLa[:, None, :]  # iLa - iLa T iLa
     Qb = jax.vmap(jnp.diag)(iLb) - iLb[:, :, None] * T * iLb[:, None, :]
-    r = -0.5 * jnp.einsum("nd,pde,ne->pn", nu, Qa, nu)                    # [P, N]
-    cc = -0.5 * jnp.einsum("nd,pde,ne->pn", nu, Qb, nu)
+    r = -0.5 * quad(Qa)                                                   # [P, N]
+    cc = -0.5 * quad(Qb)
     const = jnp.log(sf2[ia]) + jnp.log(sf2[ib]) - half_logdet             # [P]
-    # log Q^{ab}_ij = [x_i, 1] G [x_j, 1]^T + r_i + const + cc_j: the row terms r_i + const go into the
-    # ones column of the small factor XG, against the constant data-side factor Xa = [X, 1]
-    Am = A @ m                                                            # [P, D]
-    mAm = Am @ m                                                          # [P]
+    # log Q^{ab}_ij = [x_i, 1] G [x_j, 1]^T + r_i + const + cc_j (x centred): the row terms r_i + const go
+    # into the ones column of the small factor XG, against the constant data-side factor Xa = [Xc, 1]
+    Am = A @ mc                                                           # [P, D]
+    mAm = Am @ mc                                                         # [P]
     G = jnp.concatenate([
         jnp.concatenate([A, -Am[:, :, None]], axis=2),
-        jnp.concatenate([-jnp.einsum("d,pde->pe", m, A)[:, None, :], mAm[:, None, None]], axis=2),
+        jnp.concatenate([-jnp.einsum("d,pde->pe", mc, A)[:, None, :], mAm[:, None, None]], axis=2),
     ], axis=1)                                                            # [P, D+1, D+1]
-    Xa = jnp.concatenate([X, jnp.ones((N, 1), X.dtype)], axis=1)          # [N, D+1]
+    Xa = jnp.concatenate([Xc, jnp.ones((N, 1), X.dtype)], axis=1)         # [N, D+1]
     XG = jnp.einsum("nd,pde->pne", Xa, G)                                 # [P, N, D+1] (small)
     XG = XG.at[:, :, D].add(r + const[:, None])
     # beta_a^T Q^{ab} beta_b - delta_ab tr(iK_a Q^{aa}) = sum(W^{ab} * Q^{ab}): one N x N pass per pair
@@ -196,3 +207,4 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
 
 
 _moments_jit = jax.jit(moments)
+_pair_weights_jit = jax.jit(pair_weights)
