@@ -168,6 +168,21 @@ def test_moments_gradient_matches_finite_differences(singular: bool) -> None:
     assert np.abs(gm).max() > 1e-2 and np.abs(gs).max() > 1e-2
 
 
+def test_moments_gradient_with_respect_to_the_data_matches_finite_differences() -> None:
+    """The data (training inputs, beta, iK) are not differentiated in a propagation, but their gradients
+    through the N x N contraction's custom reverse pass are exact too."""
+    D, E = 3, 2
+    gp = random_gp(D, E, N=15, seed=16)
+    m, s = random_input(D, seed=17)
+    rng = np.random.default_rng(18)
+    w = [rng.standard_normal(E), rng.standard_normal((E, E)), rng.standard_normal((D, E))]
+    with jax.enable_x64(True):
+        f = gp.factors
+        loss = jax.jit(lambda X, beta, iK: _weighted_moments(f._replace(X=X, beta=beta, iK=iK), jnp.asarray(m),
+                                                             jnp.asarray(s), *w))
+        check_grads(loss, (f.X, f.beta, f.iK), order=1, modes=("rev",), eps=1e-6, atol=1e-7, rtol=1e-6)
+
+
 def test_moments_inside_scan_and_grad() -> None:
     """The propagation calls moments inside lax.scan and differentiates through it."""
     gp = random_gp(3, 3, N=20, seed=14)

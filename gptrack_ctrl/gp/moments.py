@@ -30,7 +30,8 @@ data-side factor ``[X, 1]`` constant and ``r_i`` absorbed into the small factor:
 The quadratic and trace terms are one reduction ``sum(W^{ab} * Q^{ab})`` with the data-only weights
 ``W^{ab} = beta_a beta_b^T - delta_ab iK_a`` (:func:`pair_weights`, computed once per model). That
 reduction is a scalar per pair, so its forward pass also forms its small Jacobians (a second
-N x N x (D+1) product) and the reverse pass neither stores nor recomputes an N x N tensor. Every quadratic
+N x N x (D+1) product, reduced to ``(D+1) x (D+1)`` for ``G`` and to ``N`` for each of the row and column
+terms) and the reverse pass neither stores nor recomputes an N x N tensor. Every quadratic
 form ``nu_i^T C nu_i`` of the mean, of ``V`` and of ``r``, ``c`` is expanded around the data mean
 ``x_c``: ``<(x_i - x_c)(x_i - x_c)^T, C> - 2 (x_i - x_c)^T C (m - x_c) + (m - x_c)^T C (m - x_c)``, whose
 first factor is data only, so a propagation stores no N x D x D or E x N x D tensor per step for the
@@ -86,29 +87,39 @@ def _contract_pairs(L: jax.Array, cc: jax.Array, W: jax.Array, R: jax.Array) -> 
     return jax.lax.map(one, (L, cc, W))
 
 
-@jax.custom_vjp
-def _q_contract(L: jax.Array, cc: jax.Array, W: jax.Array, R: jax.Array) -> jax.Array:
-    """``S_p = sum_{n,m} W_pnm exp(L_pn . R_m + cc_pm)`` [P]; the last column of ``R`` must be ones.
+def _row_factor(G: jax.Array, rc: jax.Array, Xa: jax.Array) -> jax.Array:
+    """``L_p = Xa G_p`` with ``rc_p`` added to its last column [P, N, K]."""
+    return jnp.einsum("nd,pde->pne", Xa, G).at[:, :, -1].add(rc)
 
-    The forward pass also forms the (small) Jacobians with respect to ``L`` and ``cc``, so the reverse pass
-    is a scaling: no N x N tensor is stored or recomputed. Cotangents for ``W`` and ``R`` are exact too
-    (recomputed; XLA removes them when, as usual, the data are not differentiated).
+
+@jax.custom_vjp
+def _q_contract(G: jax.Array, rc: jax.Array, cc: jax.Array, W: jax.Array, Xa: jax.Array) -> jax.Array:
+    """``S_p = sum_{n,m} W_pnm exp(L_pn . Xa_m + cc_pm)`` [P] with ``L_p = Xa G_p + rc_p e_K^T``; the last column
+    of ``Xa`` [N, K] must be ones.
+
+    The forward pass also forms the Jacobians with respect to ``G`` [P, K, K], ``rc`` and ``cc`` [P, N], so
+    the reverse pass is a scaling and keeps no N x K tensor per pair. Cotangents for the data ``W`` and
+    ``Xa`` are exact too (recomputed; XLA removes them when, as usual, the data are not differentiated).
     """
-    J, _ = _contract_pairs(L, cc, W, R)
+    J, _ = _contract_pairs(_row_factor(G, rc, Xa), cc, W, Xa)
     return jnp.sum(J[:, :, -1], axis=1)
 
 
-def _q_contract_fwd(L: jax.Array, cc: jax.Array, W: jax.Array,
-                    R: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
-    J, cs = _contract_pairs(L, cc, W, R)
-    return jnp.sum(J[:, :, -1], axis=1), (J, cs, L, cc, W, R)
+def _q_contract_fwd(G: jax.Array, rc: jax.Array, cc: jax.Array, W: jax.Array,
+                    Xa: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    J, cs = _contract_pairs(_row_factor(G, rc, Xa), cc, W, Xa)           # dS_p / dL_p, dS_p / dcc_p
+    jG = jnp.einsum("nd,pne->pde", Xa, J)                                 # dS_p / dG_p = Xa^T J_p
+    return jnp.sum(J[:, :, -1], axis=1), (jG, J[:, :, -1], cs, G, rc, cc, W, Xa)
 
 
 def _q_contract_bwd(res: tuple[jax.Array, ...], g: jax.Array) -> tuple[jax.Array, ...]:
-    J, cs, L, cc, W, R = res
-    dW = jax.lax.map(lambda a: a[2] * jnp.exp(a[0] @ R.T + a[1][None, :]), (L, cc, g))   # g_p Q^p
-    dR = jnp.einsum("pnm,pne->me", dW * W, L)
-    return g[:, None, None] * J, g[:, None] * cs, dW, dR
+    jG, jr, cs, G, rc, cc, W, Xa = res
+    L = _row_factor(G, rc, Xa)
+    dW = jax.lax.map(lambda a: a[2] * jnp.exp(a[0] @ Xa.T + a[1][None, :]), (L, cc, g))   # g_p Q^p
+    gF = dW * W                                                           # g_p F^p
+    dXa = (jnp.einsum("pnm,pne->me", gF, L)                               # through the column factor
+           + jnp.einsum("pnm,mk,pdk->nd", gF, Xa, G))                     # through L = Xa G
+    return g[:, None, None] * jG, g[:, None] * jr, g[:, None] * cs, dW, dXa
 
 
 _q_contract.defvjp(_q_contract_fwd, _q_contract_bwd)
@@ -189,7 +200,7 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
     cc = -0.5 * quad(Qb)
     const = jnp.log(sf2[ia]) + jnp.log(sf2[ib]) - half_logdet             # [P]
     # log Q^{ab}_ij = [x_i, 1] G [x_j, 1]^T + r_i + const + cc_j (x centred): the row terms r_i + const go
-    # into the ones column of the small factor XG, against the constant data-side factor Xa = [Xc, 1]
+    # into the ones column of the row factor L = Xa G, against the constant data-side factor Xa = [Xc, 1]
     Am = A @ mc                                                           # [P, D]
     mAm = Am @ mc                                                         # [P]
     G = jnp.concatenate([
@@ -197,10 +208,8 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
         jnp.concatenate([-jnp.einsum("d,pde->pe", mc, A)[:, None, :], mAm[:, None, None]], axis=2),
     ], axis=1)                                                            # [P, D+1, D+1]
     Xa = jnp.concatenate([Xc, jnp.ones((N, 1), X.dtype)], axis=1)         # [N, D+1]
-    XG = jnp.einsum("nd,pde->pne", Xa, G)                                 # [P, N, D+1] (small)
-    XG = XG.at[:, :, D].add(r + const[:, None])
     # beta_a^T Q^{ab} beta_b - delta_ab tr(iK_a Q^{aa}) = sum(W^{ab} * Q^{ab}): one N x N pass per pair
-    Sp = _q_contract(XG, cc, W, Xa) - M[ia] * M[ib]
+    Sp = _q_contract(G, r + const[:, None], cc, W, Xa) - M[ia] * M[ib]
     Sp = Sp.at[:E].add(sf2)
     S = jnp.zeros((E, E), Sp.dtype).at[ia, ib].set(Sp).at[ib, ia].set(Sp)
     return M, S, V
