@@ -365,7 +365,7 @@ class GPModel:
         m = as_array("m", np.reshape(np.asarray(m, dtype=float), -1) if np.ndim(m) == 0 else m, (self.D,))
         s = as_psd("s", s, self.D)
         with float64():
-            M, S, V = _moments_jit(self.factors, jnp.asarray(m), jnp.asarray(s))
+            M, S, V = _moments_jit(self.factors, jnp.asarray(m), jnp.asarray(s), self.pair_weights)
             M, S, V = np.asarray(M), np.asarray(S), np.asarray(V)
         return M, 0.5 * (S + S.T), s @ V
 
