@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from gptrack_ctrl.cli import paper_problem
+from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.dynamics import DynamicsModel, _gp_columns, _state_inputs, training_pairs
 from gptrack_ctrl.gp import GPModel
 from gptrack_ctrl.lq import design_lq_tracker
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lq-rollouts", type=int, default=6)
     ap.add_argument("--mc", type=int, default=100, help="Monte Carlo rollouts of the true cost")
     args = ap.parse_args(argv)
+    enable_compilation_cache()
     plant, reference, Hr = paper_problem("double")
     c = plant.tracking_output
     lq = design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=1e-2, reference=reference, horizon=100,

@@ -166,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--quiet", action="store_true", help="no progress output, only the table")
     cmp_.add_argument("--no-compile-cache", action="store_true",
                       help="do not use JAX's persistent compilation cache (default: on, in "
-                           "$GPTRACK_CTRL_CACHE or ~/.cache/gptrack_ctrl/jax)")
+                           "$GPTRACK_CTRL_CACHE, else $XDG_CACHE_HOME/gptrack_ctrl/jax, else "
+                           "~/.cache/gptrack_ctrl/jax)")
     cmp_.set_defaults(func=compare)
     return parser
 

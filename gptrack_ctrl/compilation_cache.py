@@ -1,10 +1,10 @@
 """JAX's persistent compilation cache for the learned core.
 
-Compiling the H-step value and gradient takes about ten seconds per shape (policy structure, horizon,
-preview length, padded GP size); a learning run meets a few shapes. With the cache on, XLA's executables are
-written to disk, and a later run (the next ``gptrack-ctrl compare``, another fit in a sweep, the next test
-session) loads them instead of compiling. The cache is keyed by the compiled program, the JAX version and the
-compiler flags, so a stale entry is never used.
+The H-step value and gradient compiles to a few hundred XLA kernels, once per shape (policy structure,
+horizon, preview length, padded GP size), and a learning run meets a few shapes. With the cache on, XLA's
+executables are written to disk, and a later run (the next ``gptrack-ctrl compare``, another fit in a sweep,
+the next test session) loads them instead of compiling. The cache is keyed by the compiled program, the JAX
+version and the compiler flags, so a stale entry is never used.
 
 The package never changes JAX's configuration on import: the command line, the experiment scripts and the
 test suite call :func:`enable_compilation_cache`; library users may call it too.

@@ -77,7 +77,9 @@ class DynamicsModel:
     gp : GPModel
         Trained on inputs ``(x, u)`` [n + m] and targets ``x' - x`` [n].
     n, m : int
-        State and input dimensions (``gp.D == n + m``, ``gp.E == n``).
+        State and input dimensions (``gp.E == n``).
+    state_inputs : sequence of int, optional
+        Indices of the states the GP sees (all ``n`` when omitted); ``gp.D == len(state_inputs) + m``.
 
     Attributes
     ----------

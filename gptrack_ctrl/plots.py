@@ -94,6 +94,8 @@ def plot_learning_curve(history: Sequence[Any], ax: Any = None, baseline: float 
     ax : matplotlib Axes, optional
     baseline : float, optional
         A horizontal reference line (e.g. the LQ tracker's evaluated cost).
+    baseline_label : str
+        Its legend entry.
     """
     from matplotlib.ticker import MaxNLocator
 
@@ -121,6 +123,7 @@ def plot_preview_sweep(Hr: Sequence[int], curves: Mapping[str, tuple[Sequence[fl
     ----------
     Hr : sequence of int
     curves : mapping name -> (means, error bars)
+    ax : matplotlib Axes, optional
     points : mapping name -> per-Hr sequences of individual results (e.g. one per seed), drawn as dots in
         the colour of the curve of the same name
     """

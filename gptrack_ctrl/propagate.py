@@ -33,8 +33,8 @@ The objective is :math:`V(\psi) = \sum_{k=1}^{H} E[c(x^{tr}_k)]`, plus
 input weight :math:`\rho > 0` (from the policy moments of step 1, the same noisy-state moments when the
 policy sees a noisy state). Its gradient with respect to the policy
 comes from JAX reverse mode through a ``lax.scan`` over the H steps. Policies, costs and the GP factors are
-pytrees, so the propagation is three module-level jitted functions of them (value, value and gradient,
-trajectory): XLA compiles once per structure and shape (policy kind, ``u_max``, cost kind, H, state and
+pytrees, so the propagation is four module-level jitted functions of them (value, value and gradient,
+trajectory, one step): XLA compiles once per structure and shape (policy kind, ``u_max``, cost kind, H, state and
 preview sizes, padded GP size) and every number, weights included, is data. No step is
 checkpointed: the GP moments keep no N x N residual (see :mod:`gptrack_ctrl.gp.moments`, "Speed"), so the stored
 residuals are small, and recomputing each step in the reverse pass would only cost time. The data-only pair
@@ -178,8 +178,9 @@ _trajectory = jax.jit(_rollout, static_argnums=4)
 
 def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None,
              input_weight: object = 0.0, delta_scale: object = None) -> Problem:
-    """The propagation's data as float64 numpy arrays, which the jitted functions take as float64 (a JAX
-    array made here, outside the float64 scope of the call, would be float32)."""
+    """The propagation's data: the GP's factors and pair weights (the model's float64 JAX arrays) and the
+    rest as float64 numpy arrays, which the jitted functions take as float64 (a JAX array made here, outside
+    the float64 scope of the call, would be float32)."""
     gp: GPModel = getattr(model, "gp", model)
     P = model.input_map if hasattr(model, "input_map") else np.eye(gp.D)
     A_r, B_r, _ = reference.augment(Hr)

@@ -343,6 +343,8 @@ def augmented_state(x: object, preview: object, n: int, p: int, Hr: int) -> np.n
     x : array_like [n]
     preview : array_like [Hr, p]
         Current sample first; a flat vector of length ``Hr*p`` in the same sample-major order is accepted.
+    n, p, Hr : int
+        State dimension, reference dimension and number of previewed samples.
 
     Returns
     -------

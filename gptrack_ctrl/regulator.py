@@ -154,7 +154,7 @@ class SelfTuningRegulator:
     search on the expected cost over ``horizon`` seconds, and a 3 s rollout on the true plant; 8 iterations give
     the paper's 30 s budget on the cart-pole (3 s horizon; the double cart-pole: 5 s, quadratic policy).
 
-    Four choices make the learning reliable, each measured on the cart-pole (see the README):
+    Five choices make the learning reliable, each measured on the cart-pole (see the README):
 
     - on the cart-pole the policy is the paper's linear one clipped at ``±u_max``
       (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the form of the LQ tracker, in place of its
@@ -168,7 +168,10 @@ class SelfTuningRegulator:
       law (``train_start="stationary"``): the training distribution then covers large tracking errors as well
       as small ones, and the policy found is one that keeps the pole up in long tracking runs;
     - the GP does not see the cart position (``state_inputs``): a cart's dynamics do not depend on where it is
-      on the track.
+      on the track;
+    - on the cart-pole every policy search also starts from a clipped LQ tracker designed on the GP model's
+      own linearisation (``model_lq_R``), and the lower result wins: a safety net for a search that starts
+      where the expected cost is flat and saturated.
 
     Parameters
     ----------

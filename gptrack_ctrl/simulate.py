@@ -292,6 +292,8 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
     cost : StageCost or callable, optional
         Stage cost of ``[x; r_k]`` (only ``cost(x)`` is used); default :func:`default_cost` with
         ``reference.S``.
+    x0_std : float
+        Standard deviation of every state's initial value about 0 (upright, cart at the origin).
     keep_trajectories : bool
         Keep every rollout in ``table.trajectories``.
     progress : bool

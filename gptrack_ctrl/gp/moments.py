@@ -30,13 +30,14 @@ data-side factor ``[X, 1]`` constant and ``r_i`` absorbed into the small factor:
 The quadratic and trace terms are one reduction ``sum(W^{ab} * Q^{ab})`` with the data-only weights
 ``W^{ab} = beta_a beta_b^T - delta_ab iK_a`` (:func:`pair_weights`, computed once per model). That
 reduction is a scalar per pair, so its forward pass also forms its small Jacobians (a second
-N x N x (D+1) product, reduced to ``(D+1) x (D+1)`` for ``G`` and to ``N`` for each of the row and column
-terms) and the reverse pass neither stores nor recomputes an N x N tensor. Every quadratic
-form ``nu_i^T C nu_i`` of the mean, of ``V`` and of ``r``, ``c`` is expanded around the data mean
-``x_c``: ``<(x_i - x_c)(x_i - x_c)^T, C> - 2 (x_i - x_c)^T C (m - x_c) + (m - x_c)^T C (m - x_c)``, whose
-first factor is data only, so a propagation stores no N x D x D or E x N x D tensor per step for the
-reverse pass. The training set is padded to a bucket of ``N`` with zero-weight points (``beta = 0``, zero
-rows/columns of ``iK``), so growing data does not recompile.
+N x N x (D+1) product, reduced to ``(D+1) x (D+1)`` for ``G`` and to ``D^2 + D + 1`` coefficients for each of
+the row and column terms) and the reverse pass neither stores nor recomputes an N x N tensor, nor stores
+one of size N per pair. Every quadratic form ``nu_i^T C nu_i`` of the mean, of ``V`` and of ``r``, ``c`` is
+expanded around the data mean ``x_c``: ``<(x_i - x_c)(x_i - x_c)^T, C> - (x_i - x_c)^T (C + C^T) (m - x_c)
++ (m - x_c)^T C (m - x_c)``, linear in the data features ``Phi_i = [vec((x_i - x_c)(x_i - x_c)^T), x_i - x_c,
+1]``, so a propagation stores no N x D x D or E x N x D tensor per step for the reverse pass. The training
+set is padded to a bucket of ``N`` with zero-weight points (``beta = 0``, zero rows/columns of ``iK``), so
+growing data does not recompile.
 """
 
 from __future__ import annotations
@@ -93,33 +94,38 @@ def _row_factor(G: jax.Array, rc: jax.Array, Xa: jax.Array) -> jax.Array:
 
 
 @jax.custom_vjp
-def _q_contract(G: jax.Array, rc: jax.Array, cc: jax.Array, W: jax.Array, Xa: jax.Array) -> jax.Array:
-    """``S_p = sum_{n,m} W_pnm exp(L_pn . Xa_m + cc_pm)`` [P] with ``L_p = Xa G_p + rc_p e_K^T``; the last column
-    of ``Xa`` [N, K] must be ones.
+def _q_contract(G: jax.Array, tr: jax.Array, tc: jax.Array, W: jax.Array, Xa: jax.Array,
+                Phi: jax.Array) -> jax.Array:
+    """``S_p = sum_{n,m} W_pnm exp(L_pn . Xa_m + cc_pm)`` [P] with ``L_p = Xa G_p + rc_p e_K^T`` and the row and
+    column terms ``rc_p = Phi tr_p``, ``cc_p = Phi tc_p`` [N], linear in the data features ``Phi`` [N, F]; the
+    last column of ``Xa`` [N, K] must be ones.
 
-    The forward pass also forms the Jacobians with respect to ``G`` [P, K, K], ``rc`` and ``cc`` [P, N], so
-    the reverse pass is a scaling and keeps no N x K tensor per pair. Cotangents for the data ``W`` and
-    ``Xa`` are exact too (recomputed; XLA removes them when, as usual, the data are not differentiated).
+    The forward pass also forms the Jacobians with respect to ``G`` [P, K, K], ``tr`` and ``tc`` [P, F], so
+    the reverse pass is a scaling and keeps no tensor of size N per pair. Cotangents for the data ``W``,
+    ``Xa`` and ``Phi`` are exact too (recomputed; XLA removes them when, as usual, the data are not
+    differentiated).
     """
-    J, _ = _contract_pairs(_row_factor(G, rc, Xa), cc, W, Xa)
+    J, _ = _contract_pairs(_row_factor(G, tr @ Phi.T, Xa), tc @ Phi.T, W, Xa)
     return jnp.sum(J[:, :, -1], axis=1)
 
 
-def _q_contract_fwd(G: jax.Array, rc: jax.Array, cc: jax.Array, W: jax.Array,
-                    Xa: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
-    J, cs = _contract_pairs(_row_factor(G, rc, Xa), cc, W, Xa)           # dS_p / dL_p, dS_p / dcc_p
+def _q_contract_fwd(G: jax.Array, tr: jax.Array, tc: jax.Array, W: jax.Array, Xa: jax.Array,
+                    Phi: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    J, cs = _contract_pairs(_row_factor(G, tr @ Phi.T, Xa), tc @ Phi.T, W, Xa)  # dS_p/dL_p, dS_p/dcc_p
     jG = jnp.einsum("nd,pne->pde", Xa, J)                                 # dS_p / dG_p = Xa^T J_p
-    return jnp.sum(J[:, :, -1], axis=1), (jG, J[:, :, -1], cs, G, rc, cc, W, Xa)
+    jr = J[:, :, -1]                                                      # dS_p / drc_p
+    return jnp.sum(jr, axis=1), (jG, jr @ Phi, cs @ Phi, G, tr, tc, W, Xa, Phi)
 
 
 def _q_contract_bwd(res: tuple[jax.Array, ...], g: jax.Array) -> tuple[jax.Array, ...]:
-    jG, jr, cs, G, rc, cc, W, Xa = res
-    L = _row_factor(G, rc, Xa)
-    dW = jax.lax.map(lambda a: a[2] * jnp.exp(a[0] @ Xa.T + a[1][None, :]), (L, cc, g))   # g_p Q^p
+    jG, jtr, jtc, G, tr, tc, W, Xa, Phi = res
+    L = _row_factor(G, tr @ Phi.T, Xa)
+    dW = jax.lax.map(lambda a: a[2] * jnp.exp(a[0] @ Xa.T + a[1][None, :]), (L, tc @ Phi.T, g))  # g_p Q^p
     gF = dW * W                                                           # g_p F^p
     dXa = (jnp.einsum("pnm,pne->me", gF, L)                               # through the column factor
            + jnp.einsum("pnm,mk,pdk->nd", gF, Xa, G))                     # through L = Xa G
-    return g[:, None, None] * jG, g[:, None] * jr, g[:, None] * cs, dW, dXa
+    dPhi = jnp.sum(gF, axis=2).T @ tr + jnp.sum(gF, axis=1).T @ tc        # through rc and cc
+    return g[:, None, None] * jG, g[:, None] * jtr, g[:, None] * jtc, dW, dXa, dPhi
 
 
 _q_contract.defvjp(_q_contract_fwd, _q_contract_bwd)
@@ -163,20 +169,22 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
     # the data side, centred at the data mean (data only: loop-invariant in a propagation)
     xc = jnp.mean(X, axis=0)
     Xc = X - xc                                                           # [N, D]
-    XX = (Xc[:, :, None] * Xc[:, None, :]).reshape(N, D * D)              # [N, D*D]
+    ones = jnp.ones((N, 1), X.dtype)
+    Phi = jnp.concatenate([(Xc[:, :, None] * Xc[:, None, :]).reshape(N, D * D), Xc, ones], axis=1)
     mc = m - xc
 
-    def quad(C: jax.Array) -> jax.Array:
-        """``nu_i^T C_k nu_i`` [K, N] for ``nu_i = x_i - m`` and ``C`` [K, D, D]."""
+    def quad_coef(C: jax.Array) -> jax.Array:
+        """``theta_k`` [K, D*D + D + 1] with ``nu_i^T C_k nu_i = Phi_i . theta_k`` for ``nu_i = x_i - m``,
+        ``C`` [K, D, D] and the data features ``Phi_i = [vec((x_i - x_c)(x_i - x_c)^T), x_i - x_c, 1]``."""
         Cm = jnp.einsum("kde,e->kd", C + jnp.swapaxes(C, 1, 2), mc)       # (C + C^T) (m - x_c)
-        return C.reshape(-1, D * D) @ XX.T - Cm @ Xc.T + 0.5 * (Cm @ mc)[:, None]
+        return jnp.concatenate([C.reshape(-1, D * D), -Cm, 0.5 * (Cm @ mc)[:, None]], axis=1)
 
     # ---- mean and input-output covariance: C_a = (s + Lambda_a)^-1 = iL B^-1 iL, B = iL s iL + I
     B = il[:, :, None] * s[None] * il[:, None, :] + eye                    # [E, D, D]
     LB = jnp.linalg.cholesky(B)
     Binv = jax.scipy.linalg.cho_solve((LB, True), jnp.broadcast_to(eye, B.shape))
     Ca = il[:, :, None] * Binv * il[:, None, :]                           # [E, D, D]
-    lq = jnp.exp(-0.5 * quad(Ca))                                         # [E, N]
+    lq = jnp.exp(-0.5 * quad_coef(Ca) @ Phi.T)                            # [E, N]
     c = sf2 / jnp.prod(jnp.diagonal(LB, axis1=1, axis2=2), axis=-1)       # alpha^2 |B|^-1/2
     lb = lq * beta * c[:, None]                                           # [E, N] = beta_i q_i
     M = jnp.sum(lb, axis=-1)
@@ -196,9 +204,9 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
     A = iLa[:, :, None] * T * iLb[:, None, :]                             # iLa T iLb (cross term)
     Qa = jax.vmap(jnp.diag)(iLa) - iLa[:, :, None] * T * iLa[:, None, :]  # iLa - iLa T iLa
     Qb = jax.vmap(jnp.diag)(iLb) - iLb[:, :, None] * T * iLb[:, None, :]
-    r = -0.5 * quad(Qa)                                                   # [P, N]
-    cc = -0.5 * quad(Qb)
     const = jnp.log(sf2[ia]) + jnp.log(sf2[ib]) - half_logdet             # [P]
+    t_r = (-0.5 * quad_coef(Qa)).at[:, -1].add(const)                      # row terms r_i + const = Phi_i . t_r
+    t_c = -0.5 * quad_coef(Qb)                                            # column terms c_j = Phi_j . t_c
     # log Q^{ab}_ij = [x_i, 1] G [x_j, 1]^T + r_i + const + cc_j (x centred): the row terms r_i + const go
     # into the ones column of the row factor L = Xa G, against the constant data-side factor Xa = [Xc, 1]
     Am = A @ mc                                                           # [P, D]
@@ -207,9 +215,9 @@ def moments(factors: GPFactors, m: jax.Array, s: jax.Array,
         jnp.concatenate([A, -Am[:, :, None]], axis=2),
         jnp.concatenate([-jnp.einsum("d,pde->pe", mc, A)[:, None, :], mAm[:, None, None]], axis=2),
     ], axis=1)                                                            # [P, D+1, D+1]
-    Xa = jnp.concatenate([Xc, jnp.ones((N, 1), X.dtype)], axis=1)         # [N, D+1]
+    Xa = jnp.concatenate([Xc, ones], axis=1)                              # [N, D+1]
     # beta_a^T Q^{ab} beta_b - delta_ab tr(iK_a Q^{aa}) = sum(W^{ab} * Q^{ab}): one N x N pass per pair
-    Sp = _q_contract(G, r + const[:, None], cc, W, Xa) - M[ia] * M[ib]
+    Sp = _q_contract(G, t_r, t_c, W, Xa, Phi) - M[ia] * M[ib]
     Sp = Sp.at[:E].add(sf2)
     S = jnp.zeros((E, E), Sp.dtype).at[ia, ib].set(Sp).at[ib, ia].set(Sp)
     return M, S, V

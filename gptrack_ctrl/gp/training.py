@@ -77,6 +77,13 @@ def hyper_penalty(hyp: LogHyperparameters, log_std_x: jax.Array, ls_ratio: float
         Of one output.
     log_std_x : [D]
         Log standard deviation of each input over the training data.
+    ls_ratio : float
+        Largest allowed ratio of a length-scale to its input's standard deviation (and of that standard
+        deviation to the length-scale).
+    snr : float
+        Largest allowed signal-to-noise ratio ``alpha / sn``.
+    power : int
+        Even exponent of the wall; larger is steeper.
     """
     ls = jnp.sum(((hyp.log_lengthscales - log_std_x) / math.log(ls_ratio)) ** power)
     return ls + ((hyp.log_signal_std - hyp.log_noise_std) / math.log(snr)) ** power
