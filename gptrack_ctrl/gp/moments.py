@@ -105,8 +105,7 @@ def _q_contract(G: jax.Array, tr: jax.Array, tc: jax.Array, W: jax.Array, Xa: ja
     ``Xa`` and ``Phi`` are exact too (recomputed; XLA removes them when, as usual, the data are not
     differentiated).
     """
-    J, _ = _contract_pairs(_row_factor(G, tr @ Phi.T, Xa), tc @ Phi.T, W, Xa)
-    return jnp.sum(J[:, :, -1], axis=1)
+    return _q_contract_fwd(G, tr, tc, W, Xa, Phi)[0]  # XLA drops the Jacobians when they are not used
 
 
 def _q_contract_fwd(G: jax.Array, tr: jax.Array, tc: jax.Array, W: jax.Array, Xa: jax.Array,
