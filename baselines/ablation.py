@@ -24,7 +24,8 @@ from figure7 import MAX_TASKS_PER_CHILD, _key, build_tasks, load_records, run_re
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
 #: one change each from the sine linear policy (the learner's cart-pole default until the clipped policy), then
-#: one change each from the clipped one (the last two combine a start spread with faster references); the robust
+#: one change each from the clipped one (the last two combine a start spread with faster references), then the
+#: nested saturation from three inner bounds and with faster references; the robust
 #: policy searches also change the training law (they are meant to make a less conservative law safe), and the
 #: final search is added to one of them
 VARIANTS: dict[str, dict] = {
@@ -61,6 +62,11 @@ VARIANTS: dict[str, dict] = {
     "clipped, spread 0.5, reference noise x2": {"policy": "saturated", "train_spread": 0.5, "train_noise": 2.0},
     "clipped, spread 0.7, reference noise x1.5": {"policy": "saturated", "train_spread": 0.7,
                                                   "train_noise": 1.5},
+    "nested saturation, inner bound from 5 N": {"policy": "nested-saturated", "nested_c": 5.0, "train_noise": 1.0},
+    "nested saturation, inner bound from 1 N": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.0},
+    "nested saturation, inner bound from 0.5 N": {"policy": "nested-saturated", "nested_c": 0.5, "train_noise": 1.0},
+    "nested saturation, inner bound from 1 N, reference noise x1.25": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                                        "train_noise": 1.25},
 }
 
 

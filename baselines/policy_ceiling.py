@@ -6,7 +6,9 @@ evaluation's own objective*: the average saturating tip cost of ``--n-train`` ro
 from rest, with the evaluation's initial-state spread and noise held fixed (common random numbers). The
 rollouts are one CasADi graph of the plant's own discrete map, so the gradient is exact; L-BFGS-B starts from
 the best-R LQ tracker (``LinearPolicy.from_lq``; with ``--policies saturated``, the clipped linear class
-``u = clip(K x_tr + b, -u_max, u_max)``, which holds that tracker itself). In the graph a dropped link is
+``u = clip(K x_tr + b, -u_max, u_max)``, which holds that tracker itself; with ``nested-saturated``, the
+nested saturation ``u = clip(K x_tr + clip(G x_tr, ±c) + b, ±u_max)``, from that law split as the learner
+splits it, with ``c = u_max / 2``). In the graph a dropped link is
 absorbing at cost 1 (the evaluation scores a fall near 1 per step), so the objective equals the evaluation's on
 rollouts without falls.
 
@@ -23,6 +25,7 @@ cost for a margin to falling.
     python baselines/policy_ceiling.py --Hr 1 3 6 --policies linear quadratic
     python baselines/policy_ceiling.py --Hr 1 3 5 --n-train 80 --maxiter 150   # more training references
     python baselines/policy_ceiling.py --Hr 1 6 --policies saturated --n-train-steps 20   # and large steps
+    python baselines/policy_ceiling.py --Hr 1 6 --policies nested-saturated --n-train-steps 20
     python baselines/policy_ceiling.py --Hr 1 3 5 --angle-weight 5 --angle-margin 0.6   # fall-aware search
     python baselines/policy_ceiling.py --Hr 1 --n-train 2 --train-seconds 3 --seconds 3 --n-eval 2 --out /tmp/c
 
@@ -56,6 +59,7 @@ from gptrack_ctrl.nmpc import _tip_stage
 from gptrack_ctrl.plants.base import Plant
 from gptrack_ctrl.policies import (
     LinearPolicy,
+    NestedSaturatedPolicy,
     Policy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
@@ -63,7 +67,7 @@ from gptrack_ctrl.policies import (
     pairwise_indices,
 )
 from gptrack_ctrl.reference import LinearReference
-from gptrack_ctrl.regulator import LearnedTracker
+from gptrack_ctrl.regulator import LearnedTracker, nested_inner
 from gptrack_ctrl.simulate import evaluate
 
 
@@ -105,26 +109,34 @@ def draw_rollouts(plant: Plant, reference: LinearReference, n: int, T: int, Hr: 
     return out
 
 
-def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int) -> ca.MX:
+def policy_v(kind: str, theta: ca.MX, x_tr: ca.MX, q: int, inner: np.ndarray | None = None) -> ca.MX:
     """Pre-squash signal ``v`` of a one-input policy, symbolic in its flat parameters.
 
     Parameters
     ----------
-    kind : {"linear", "quadratic", "saturated"}
+    kind : {"linear", "quadratic", "saturated", "nested-saturated"}
     theta : casadi.MX
         Flat parameters in the policies' own order (:attr:`LinearPolicy.params`, :attr:`QuadraticPolicy.params`,
-        :attr:`SaturatedLinearPolicy.params`).
+        :attr:`SaturatedLinearPolicy.params`, :attr:`NestedSaturatedPolicy.params`).
     x_tr : casadi.MX [q]
         Augmented state the policy sees.
     q : int
+    inner : ndarray of int, optional
+        The entries of ``x_tr`` the nested policy's ``G`` acts on (needed for that kind).
 
     Returns
     -------
     casadi.MX
-        ``K x_tr (+ L z_tr) + b``.
+        ``K x_tr (+ L z_tr) + b``, or ``K x_tr + clip(G x_tr[inner], ±c) + b`` for the nested policy.
     """
     K, rest = theta[:q], theta[q:]
     v = ca.dot(K, x_tr)
+    if kind == "nested-saturated":
+        k = len(inner)
+        G, b, log_c = rest[:k], rest[k], rest[k + 1]
+        c = ca.exp(log_c)
+        w = ca.dot(G, ca.vertcat(*[x_tr[int(i)] for i in inner]))
+        return v + ca.fmin(ca.fmax(w, -c), c) + b
     if kind == "quadratic":
         rows, cols = pairwise_indices(q)
         z = ca.vertcat(*[x_tr[int(i)] * x_tr[int(j)] for i, j in zip(rows, cols)])
@@ -143,8 +155,8 @@ def rollout_objective(plant: Plant, S: np.ndarray, kind: str, Hr: int, rollouts:
         A one-input plant; its own discrete map ``plant.F`` and process noise ``plant.noise_std``.
     S : ndarray [n, p]
         The reference map; the stage cost is the evaluation's (the NMPC's symbolic tip cost of ``[x; r_k]``).
-    kind : {"linear", "quadratic", "saturated"}
-        The sine policies ``u = u_max sin(v)``, or the clipped linear one ``u = clip(v, -u_max, u_max)``.
+    kind : {"linear", "quadratic", "saturated", "nested-saturated"}
+        The sine policies ``u = u_max sin(v)``, or the clipped ones ``u = clip(v, -u_max, u_max)``.
     Hr : int
     rollouts : list of dict
         From :func:`draw_rollouts`; the policy sees ``x + noise_std v`` and the preview, the plant adds
@@ -166,13 +178,14 @@ def rollout_objective(plant: Plant, S: np.ndarray, kind: str, Hr: int, rollouts:
         raise ValueError(f"the search is written for one input, the plant has m = {plant.m}")
     n, p = plant.n, rollouts[0]["r"].shape[1]
     q = n + p * Hr
-    n_theta = q + 1 + (n_pairs(q) if kind == "quadratic" else 0)
+    inner = nested_inner(plant, q)
+    n_theta = q + 1 + {"quadratic": n_pairs(q), "nested-saturated": len(inner) + 1}.get(kind, 0)
     sigma = plant.noise_std
     u_max = float(np.asarray(plant.u_max).ravel()[0])
     x, prev, v, w, theta = (ca.MX.sym(s, d) for s, d in (("x", n), ("prev", p * Hr), ("v", n), ("w", n),
                                                           ("theta", n_theta)))
-    pre = policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q)
-    u = ca.fmin(ca.fmax(pre, -u_max), u_max) if kind == "saturated" else u_max * ca.sin(pre)
+    pre = policy_v(kind, theta, ca.vertcat(x + sigma * v, prev), q, inner)
+    u = u_max * ca.sin(pre) if kind in ("linear", "quadratic") else ca.fmin(ca.fmax(pre, -u_max), u_max)
     c = _tip_stage(plant, np.asarray(S, dtype=float))(x, prev[:p])
     # A dropped link is absorbing, at cost 1: the evaluation counts the rollout as a fall whatever follows, and
     # the gradient through a spinning pole (chaotic over tens of steps) would only mislead the search.
@@ -198,12 +211,17 @@ def rollout_objective(plant: Plant, S: np.ndarray, kind: str, Hr: int, rollouts:
     return ca.Function("J", [th], [J, ca.gradient(J, th)]), n_theta
 
 
-def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float) -> Policy:
-    """The package's policy object with flat parameters ``theta``."""
+def as_policy(kind: str, theta: np.ndarray, q: int, u_max: float, inner: np.ndarray | None = None) -> Policy:
+    """The package's policy object with flat parameters ``theta`` (``inner``: the nested policy's, see
+    :func:`policy_v`)."""
     if kind == "linear":
         return LinearPolicy(theta[None, :q], theta[q:], u_max)
     if kind == "saturated":
         return SaturatedLinearPolicy(theta[None, :q], theta[q:], u_max)
+    if kind == "nested-saturated":
+        k = len(inner)
+        return NestedSaturatedPolicy(theta[None, :q], theta[None, q:q + k], theta[q + k:q + k + 1],
+                                     theta[q + k + 1:], u_max, inner=inner)
     return QuadraticPolicy(theta[None, :q], theta[None, q:q + n_pairs(q)], theta[q + n_pairs(q):], u_max)
 
 
@@ -219,7 +237,10 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
     start = LinearPolicy.from_lq(lq)
     q, u_max = start.q, float(np.asarray(plant.u_max).ravel()[0])
     theta0 = {"linear": start.params, "quadratic": QuadraticPolicy.from_linear(start).params,
-              "saturated": SaturatedLinearPolicy.from_lq(lq).params}[kind]
+              "saturated": SaturatedLinearPolicy.from_lq(lq).params,
+              "nested-saturated": NestedSaturatedPolicy.from_linear(  # split as the learner splits it
+                  SaturatedLinearPolicy.from_lq(lq), nested_inner(plant, q)).params,
+              }[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
     if args.n_train_steps:  # large initial steps too, from a seed the evaluations do not use
@@ -235,7 +256,8 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
 
     J0 = fun(theta0)[0]
     res = minimize(fun, theta0, jac=True, method="L-BFGS-B", options={"maxiter": args.maxiter})
-    best = LearnedTracker(as_policy(kind, res.x, q, u_max), n=plant.n, p=reference.p, Hr=Hr, dt=plant.dt)
+    best = LearnedTracker(as_policy(kind, res.x, q, u_max, nested_inner(plant, q)), n=plant.n, p=reference.p, Hr=Hr,
+                          dt=plant.dt)
     table = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference, args.n_eval, T_eval,
                      np.random.default_rng(args.eval_seed + 1))
     steps = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference.stationary(), args.n_eval, T_eval,
@@ -313,8 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run the searches asked for (skipping finished ones) and write the table of every run like them."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
-    ap.add_argument("--policies", nargs="+", default=["linear"], choices=["linear", "quadratic", "saturated"],
-                    help="policy classes searched (linear; saturated: clipped at u_max, starts at the LQ law itself)")
+    ap.add_argument("--policies", nargs="+", default=["linear"],
+                    choices=["linear", "quadratic", "saturated", "nested-saturated"],
+                    help="policy classes searched (linear; saturated: clipped at u_max, starts at the LQ law itself; "
+                         "nested-saturated: that law split into a nested saturation)")
     ap.add_argument("--n-train", type=int, default=20, help="training rollouts (20: the LQ tuning references)")
     ap.add_argument("--n-train-steps", type=int, default=0,
                     help="further training rollouts with large initial steps (r_0 from the stationary law; 0)")

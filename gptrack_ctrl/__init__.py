@@ -15,7 +15,13 @@ from .lq import LQTracker, design_lq_tracker, tune_lq_tracker
 from .nmpc import NMPCSolverWarning, NMPCTracker, design_nmpc_tracker
 from .optimize import optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
-from .policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy
+from .policies import (
+    LinearPolicy,
+    NestedSaturatedPolicy,
+    QuadraticPolicy,
+    SaturatedLinearPolicy,
+    SaturatedQuadraticPolicy,
+)
 from .propagate import long_term_cost, predict_trajectory
 from .reference import LinearReference, cart_position_map
 from .regulator import LearnedTracker, SelfTuningRegulator
@@ -25,7 +31,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CartPole", "DoubleCartPole", "DynamicsModel", "GPModel", "KalmanObserver", "LQTracker", "LearnedTracker",
-    "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "OutputFeedback", "Plant",
+    "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "NestedSaturatedPolicy",
+    "OutputFeedback", "Plant",
     "QuadraticCost", "QuadraticPolicy", "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost",
     "SelfTuningRegulator", "TipCost", "Trajectory", "UnscentedObserver", "ZeroController", "cart_position_map",
     "design_lq_tracker", "design_nmpc_tracker", "evaluate", "load", "long_term_cost", "optimize_policy",

@@ -28,6 +28,7 @@ KINDS: dict[str, tuple[str, str]] = {
     "QuadraticPolicy": ("gptrack_ctrl.policies", "QuadraticPolicy"),
     "SaturatedLinearPolicy": ("gptrack_ctrl.policies", "SaturatedLinearPolicy"),
     "SaturatedQuadraticPolicy": ("gptrack_ctrl.policies", "SaturatedQuadraticPolicy"),
+    "NestedSaturatedPolicy": ("gptrack_ctrl.policies", "NestedSaturatedPolicy"),
     "KalmanObserver": ("gptrack_ctrl.estimate", "KalmanObserver"),
     "UnscentedObserver": ("gptrack_ctrl.estimate", "UnscentedObserver"),
     "OutputFeedback": ("gptrack_ctrl.estimate", "OutputFeedback"),

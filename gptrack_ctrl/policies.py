@@ -10,7 +10,9 @@ Two sine-squashed policies ``u = u_max * sin(v)`` (pilco-matlab's ``conlin``/``c
 and two clipped ones, the form of an LQ tracker with an input bound (one input):
 
 - :class:`SaturatedLinearPolicy`: ``u = clip(K x_tr + b, -u_max, u_max)``;
-- :class:`SaturatedQuadraticPolicy`: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``.
+- :class:`SaturatedQuadraticPolicy`: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``;
+- :class:`NestedSaturatedPolicy`: ``u = clip(K x_tr + clip(G x_tr[inner], -c, c) + b, -u_max, u_max)``, a
+  nested saturation that bounds what one part of the law (a cart's tracking) takes from the input.
 
 The sine squashes every input below the linear law's (``|sin v| < |v|``), so the sine image of an LQ gain drops
 the pole where the clipped LQ law does not; the clipped classes hold the LQ law itself.
@@ -24,8 +26,8 @@ covariance ``cov(u)`` [m, m] and the input-output covariance ``C = cov(x_tr, u)`
   Isserlis); ``v`` is then moment-matched by a Gaussian jointly Gaussian with ``x_tr`` (as in PILCO) and the
   sine moments are taken under that Gaussian.
 - Saturated linear: ``v`` is exactly Gaussian and the clipped moments are the truncated-normal ones, so the
-  moments are exact (:func:`clip_moments`). Saturated quadratic: the clip of the moment-matched ``v``, as for
-  the sine.
+  moments are exact (:func:`clip_moments`). Saturated quadratic and nested: the clip of the moment-matched
+  ``v`` (whose own moments are exact), as for the sine.
 
 The maths is written once as pure JAX functions (:func:`sin_moments`, :func:`linear_moments`, :func:`clip_moments`,
 :func:`quadratic_v_moments`, :func:`quadratic_moments`, :func:`pairwise_product_moments`), usable under
@@ -58,6 +60,7 @@ from ._numpy_api import float64, numpy_api
 
 __all__ = [
     "LinearPolicy",
+    "NestedSaturatedPolicy",
     "POLICY_TYPES",
     "Policy",
     "QuadraticPolicy",
@@ -359,6 +362,8 @@ class _Policy:
 
     kind: ClassVar[str] = ""
     _fields: ClassVar[tuple[str, ...]] = ()
+    #: structure beside ``u_max`` that is static in the pytree (tuples of ints), passed to the constructor by name
+    _static: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, K: object, b: object, u_max: object) -> None:
         K_arr = as_array("K", K, (None, None))
@@ -370,16 +375,23 @@ class _Policy:
         self.u_max = read_only_copy(_check_u_max(u_max, m))
 
     # --- pytree -------------------------------------------------------------------------------------
-    def tree_flatten(self) -> tuple[tuple[Array, ...], tuple[float, ...]]:
-        return tuple(getattr(self, name) for name in self._fields), tuple(np.asarray(self.u_max).tolist())
+    def tree_flatten(self) -> tuple[tuple[Array, ...], tuple[Any, ...]]:
+        static = tuple(getattr(self, name) for name in self._static)
+        return tuple(getattr(self, name) for name in self._fields), (tuple(np.asarray(self.u_max).tolist()), static)
 
     @classmethod
-    def tree_unflatten(cls, u_max: tuple[float, ...], leaves: tuple[Any, ...]) -> _Policy:
+    def tree_unflatten(cls, aux: tuple[Any, ...], leaves: tuple[Any, ...]) -> _Policy:
+        u_max, static = aux
         obj = object.__new__(cls)
         for name, leaf in zip(cls._fields, leaves):
             setattr(obj, name, leaf)
+        for name, value in zip(cls._static, static):
+            setattr(obj, name, value)
         obj.u_max = np.asarray(u_max)
         return obj
+
+    def _static_kwargs(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self._static}
 
     # --- shape and parameters -----------------------------------------------------------------------
     @property
@@ -410,7 +422,8 @@ class _Policy:
         with float64():
             _, unravel = ravel_pytree(self)
             parts = unravel(jnp.asarray(theta))
-        return type(self)(**{name: np.asarray(getattr(parts, name)) for name in self._fields}, u_max=self.u_max)
+        return type(self)(**{name: np.asarray(getattr(parts, name)) for name in self._fields}, u_max=self.u_max,
+                          **self._static_kwargs())
 
     # --- pure JAX -----------------------------------------------------------------------------------
     def jax_v(self, x: Array) -> Array:
@@ -452,10 +465,11 @@ class _Policy:
 
     # --- persistence --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Plain description: ``{"kind": str, "u_max": array, <parameter arrays>}`` (copies)."""
+        """Plain description: ``{"kind": str, "u_max": array, <parameter arrays>, <static structure>}`` (copies)."""
         out: dict[str, Any] = {"kind": self.kind}
         out.update({name: np.array(getattr(self, name)) for name in self._fields})
         out["u_max"] = np.array(self.u_max)
+        out.update({name: np.array(value, dtype=int) for name, value in self._static_kwargs().items()})
         return out
 
     @classmethod
@@ -464,10 +478,10 @@ class _Policy:
         kind = str(np.asarray(data.get("kind", "")))
         if kind != cls.kind:
             raise ValueError(f"data describes a {kind!r} policy, expected {cls.kind!r}")
-        missing = [name for name in (*cls._fields, "u_max") if name not in data]
+        missing = [name for name in (*cls._fields, "u_max", *cls._static) if name not in data]
         if missing:
             raise ValueError(f"policy data is missing {missing}")
-        return cls(**{name: data[name] for name in cls._fields}, u_max=data["u_max"])
+        return cls(**{name: data[name] for name in (*cls._fields, *cls._static)}, u_max=data["u_max"])
 
     def save(self, path: str | Path) -> Path:
         """Write the policy to ``path`` (``.npz`` appended if missing): arrays + JSON metadata, no pickle."""
@@ -478,7 +492,7 @@ class _Policy:
     def load(cls, path: str | Path) -> _Policy:
         """Load a policy written by :meth:`save` (``path`` with or without ``.npz``)."""
         data, meta = _io.read(path, cls.__name__)
-        _io.require(_io.resolve(path), data, meta, (*cls._fields, "u_max"), ("kind",))
+        _io.require(_io.resolve(path), data, meta, (*cls._fields, "u_max", *cls._static), ("kind",))
         try:
             return cls.from_dict({**data, "kind": meta["kind"]})
         except (TypeError, ValueError) as exc:
@@ -729,14 +743,124 @@ class SaturatedQuadraticPolicy(_ClippedPolicy):
         return cls(policy.K, np.zeros((1, n_pairs(policy.q))), policy.b, policy.u_max)
 
 
+@jax.tree_util.register_pytree_node_class
+class NestedSaturatedPolicy(_ClippedPolicy):
+    r"""Nested saturation, one input: ``u = clip(K x_tr + clip(G x_tr, -c, c) + b, -u_max, u_max)``.
+
+    ``G`` acts on the entries ``inner`` of ``x_tr`` only (``G x_tr`` stands for ``G x_tr[inner]``). The inner clip
+    bounds what that part of the law (on a cart: its position, velocity and the preview) can ask of the input,
+    so that the rest (``K``, the pole) keeps at least ``u_max - c`` of it after a large reference move; inside
+    both bounds it is a linear law. :meth:`from_linear` splits a clipped linear law, such as an LQ tracker's,
+    into the two parts. ``c = exp(log_c)`` is learned with the gains.
+
+    Moments for ``x_tr ~ N(mean, cov)``: ``w = G x_tr`` is Gaussian, so the moments of ``clip(w, ±c)`` and its
+    covariance with ``x_tr`` (``cov G^T P(|w| < c)``, Stein's lemma) are exact, and so are the mean and variance
+    of ``v = K x_tr + clip(w, ±c) + b`` and ``cov(x_tr, v)``; the outer clip is applied to the moment-matched
+    Gaussian ``v`` (:func:`clip_moments`), as in :class:`SaturatedQuadraticPolicy`.
+
+    Parameters
+    ----------
+    K : array_like [1, q]
+        Gain outside the inner clip.
+    G : array_like [1, len(inner)]
+        Gain inside it, on ``x_tr[inner]``.
+    b : array_like [1]
+        Offset.
+    log_c : array_like [1]
+        Log of the inner bound ``c`` (in units of the input).
+    u_max : float or array_like [1]
+        Positive input bound (fixed, not learned).
+    inner : sequence of int, optional
+        Distinct entries of ``x_tr`` that ``G`` acts on, in increasing order (static); all of them by default.
+
+    Notes
+    -----
+    A pytree with leaves ``(K, G, b, log_c)`` and static ``(u_max, inner)``; flat parameter order
+    (:attr:`params`): ``[K.ravel() (q), G.ravel() (len(inner)), b (1), log_c (1)]``.
+    """
+
+    kind: ClassVar[str] = "nested-saturated"
+    _fields: ClassVar[tuple[str, ...]] = ("K", "G", "b", "log_c")
+    _static: ClassVar[tuple[str, ...]] = ("inner",)
+
+    def __init__(self, K: object, G: object, b: object, log_c: object, u_max: object,
+                 inner: object = None) -> None:
+        super().__init__(K, b, u_max)
+        self.inner = tuple(range(self.q)) if inner is None else _check_inner(inner, self.q)
+        self.G = read_only_copy(as_array("G", G, (1, len(self.inner))))
+        log_c = as_vector("log_c", log_c, 1)
+        if not np.all(np.isfinite(log_c)):
+            raise ValueError(f"log_c must be finite, got {log_c.tolist()}")
+        self.log_c = read_only_copy(log_c)
+
+    @property
+    def c(self) -> float:
+        """The inner bound ``exp(log_c)``."""
+        return float(np.exp(np.asarray(self.log_c)[0]))
+
+    def jax_v(self, x: Array) -> Array:
+        c = jnp.exp(self.log_c)
+        w = x[..., np.asarray(self.inner)] @ jnp.asarray(self.G).T
+        return x @ jnp.asarray(self.K).T + jnp.clip(w, -c, c) + self.b
+
+    def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+        K, G, inner = jnp.asarray(self.K)[0], jnp.asarray(self.G)[0], np.asarray(self.inner)
+        cov_xw = cov[:, inner] @ G  # [q]
+        M_w, S_w, Z_w = clip_moments(G @ mean[inner], G @ cov_xw[inner], jnp.exp(self.log_c[0]))
+        cov_xk = cov @ K
+        cov_xv = cov_xk + Z_w * cov_xw
+        var_v = K @ cov_xk + S_w + 2.0 * Z_w * (K @ cov_xw)
+        return self._clip(K @ mean + M_w + self.b[0], var_v, cov_xv[:, None])
+
+    @classmethod
+    def from_linear(cls, policy: SaturatedLinearPolicy, inner: object,
+                    c: float | None = None) -> NestedSaturatedPolicy:
+        """Split a clipped linear policy (e.g. an LQ law) into the nested form.
+
+        Parameters
+        ----------
+        policy : SaturatedLinearPolicy
+        inner : sequence of int
+            Entries of ``x_tr`` (distinct, increasing) whose gains go inside the inner clip (``G``); the others
+            stay in ``K``.
+        c : float, optional
+            Inner bound; half the input bound by default.
+
+        Returns
+        -------
+        NestedSaturatedPolicy
+            Equal to ``policy`` wherever ``|G x_tr[inner]| <= c``.
+        """
+        if not isinstance(policy, SaturatedLinearPolicy):
+            raise TypeError(f"policy must be a SaturatedLinearPolicy, got {type(policy).__name__}")
+        inner = list(_check_inner(inner, policy.q))
+        u_max = float(np.asarray(policy.u_max)[0])
+        c = 0.5 * u_max if c is None else float(c)
+        if not (np.isfinite(c) and c > 0):
+            raise ValueError(f"c must be positive, got {c}")
+        K = np.array(policy.K)
+        K[0, inner] = 0.0
+        return cls(K, policy.K[:, inner], policy.b, [np.log(c)], policy.u_max, inner=inner)
+
+
+def _check_inner(inner: object, q: int) -> tuple[int, ...]:
+    """``inner`` as a tuple of distinct increasing indices into ``x_tr`` [q] (at least one)."""
+    idx = np.asarray(inner).ravel()
+    if (idx.size == 0 or not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= q
+            or np.any(np.diff(idx) <= 0)):
+        raise ValueError(f"inner must be distinct increasing indices in [0, {q}), got {idx.tolist()}")
+    return tuple(int(i) for i in idx)
+
+
 _v_moments = jax.jit(lambda policy, mean, cov: quadratic_v_moments(
     jnp.asarray(policy.K), jnp.asarray(policy.L), jnp.asarray(policy.b), mean, cov))
 
 #: any policy of the package
-Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy
+Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy | NestedSaturatedPolicy
 
 _KINDS: dict[str, type[_Policy]] = {cls.kind: cls for cls in
-                                    (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy)}
+                                    (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy,
+                                     NestedSaturatedPolicy)}
 #: the policy classes, in the order of their kinds
 POLICY_TYPES = tuple(_KINDS.values())
 

@@ -27,6 +27,7 @@ from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     POLICY_TYPES,
     LinearPolicy,
+    NestedSaturatedPolicy,
     Policy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
@@ -41,6 +42,8 @@ from .simulate import Trajectory, default_cost, simulate
 POLICIES = tuple(cls.kind for cls in POLICY_TYPES)
 #: the quadratic kinds, built from a linear policy of their family
 _QUADRATIC = {cls.kind: cls for cls in (QuadraticPolicy, SaturatedQuadraticPolicy)}
+#: the kinds whose input is clipped at the bound (one input), built from a clipped linear policy
+_CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSaturatedPolicy.kind)
 
 #: per plant: the paper's prediction horizon (s), the policy (on the cart-pole the clipped form of the paper's
 #: linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not), the
@@ -181,13 +184,17 @@ class SelfTuningRegulator:
         The reference class to track (its filter; its own initial law is what ``train_start="rest"`` uses).
     Hr : int
         Preview samples.
-    policy : {"linear", "quadratic", "saturated", "saturated-quadratic"}, optional
+    policy : {"linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"}, optional
         Policy structure; by default the plant's (``PAPER_SETTINGS``): the paper's quadratic policy on the
         double cart-pole, the clipped linear one on the cart-pole (the paper's is the sine linear).
         ``"linear"``/``"quadratic"``: the paper's sine-squashed policies. ``"saturated"``:
         ``u = clip(K x_tr + b, -u_max, u_max)`` (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the
         form of the LQ tracker;
-        ``"saturated-quadratic"``: the clipped quadratic policy. The clipped ones take one input.
+        ``"saturated-quadratic"``: the clipped quadratic policy. ``"nested-saturated"``:
+        ``u = clip(K x_tr + clip(G x_tr[inner], ±c) + b, ±u_max)``
+        (:class:`~gptrack_ctrl.policies.NestedSaturatedPolicy`), the inner clip on :attr:`nested_inner` (on a
+        cart: its position and velocity, and the preview), ``c`` learned from ``nested_c``. The clipped ones take
+        one input.
     horizon : float, optional
         Prediction horizon in seconds (``round(horizon / dt)`` steps); the paper's by default.
     cost : {"tip", "quadratic-form"} or cost object, optional
@@ -232,6 +239,12 @@ class SelfTuningRegulator:
         where they rescue a search that starts in a region where the expected cost is flat and saturated
         (predicted near 0.8 in every iteration, the pole dropped every time), and change nothing otherwise;
         none on other plants. Empty: none.
+    nested_c : float, optional
+        Inner bound ``c`` that the ``"nested-saturated"`` policy starts from (every start: the random one and the
+        model-LQ ones); ``u_max / 10`` by default. It is then learned. From ``u_max / 2`` the inner clip is
+        rarely active under the start belief, its gradient is near 0, and at long previews the search ends
+        where the clipped linear policy does; from ``u_max / 10`` and ``u_max / 20`` the fits measured cost the
+        same to 2 decimals.
     observation_noise : {"none", "model"}, float or array_like [n]
         Noise on the state that the policy sees in the belief propagation, ``u = pi(x + v, preview)``,
         ``v ~ N(0, diag(std^2))``, as the policy sees a noisy state on the plant: ``"model"`` takes the GP's
@@ -307,7 +320,8 @@ class SelfTuningRegulator:
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
                  train_spread: float = 1.0, train_noise: float = 1.0,
-                 state_inputs: Any = "auto", model_lq_R: Any = None, observation_noise: Any = "none",
+                 state_inputs: Any = "auto", model_lq_R: Any = None, nested_c: float | None = None,
+                 observation_noise: Any = "none",
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
                  robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
@@ -324,7 +338,7 @@ class SelfTuningRegulator:
         policy = paper["policy"] if policy is None else policy
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-        if policy.startswith("saturated") and plant.m != 1:
+        if policy in _CLIPPED and plant.m != 1:
             raise ValueError(f"the {policy} policy takes one input, the plant has m = {plant.m}")
         if warm_start not in (None, "lq"):
             raise ValueError(f"warm_start must be None or 'lq', got {warm_start!r}")
@@ -371,6 +385,9 @@ class SelfTuningRegulator:
         self.model_lq_R = np.asarray(model_lq_R, dtype=float).ravel()
         if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
             raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
+        self.nested_c = 0.1 * float(np.ravel(plant.u_max)[0]) if nested_c is None else float(nested_c)
+        if not (np.isfinite(self.nested_c) and self.nested_c > 0):
+            raise ValueError(f"nested_c must be positive, got {nested_c!r}")
         if isinstance(observation_noise, str):
             if observation_noise not in ("model", "none"):
                 raise ValueError(f"observation_noise must be 'model', 'none' or standard deviations, got "
@@ -446,10 +463,18 @@ class SelfTuningRegulator:
     @property
     def _linear_class(self) -> type[LinearPolicy] | type[SaturatedLinearPolicy]:
         """The linear member of the learner's policy family: clipped or sine-squashed."""
-        return SaturatedLinearPolicy if self.policy_kind.startswith("saturated") else LinearPolicy
+        return SaturatedLinearPolicy if self.policy_kind in _CLIPPED else LinearPolicy
+
+    @property
+    def nested_inner(self) -> np.ndarray:
+        """Entries of ``x_tr`` inside the inner clip of the ``"nested-saturated"`` policy (:func:`nested_inner`)."""
+        return nested_inner(self.plant, self.q)
 
     def _as_kind(self, linear: LinearPolicy | SaturatedLinearPolicy) -> Policy:
-        """A linear policy of the learner's family as the learner's kind (the quadratic ones with ``L = 0``)."""
+        """A linear policy of the learner's family as the learner's kind (the quadratic ones with ``L = 0``, the
+        nested one split at :attr:`nested_inner` with the inner bound at ``nested_c``)."""
+        if self.policy_kind == NestedSaturatedPolicy.kind:
+            return NestedSaturatedPolicy.from_linear(linear, self.nested_inner, self.nested_c)
         quadratic = _QUADRATIC.get(self.policy_kind)
         return linear if quadratic is None else quadratic.from_linear(linear)
 
@@ -663,6 +688,14 @@ class SelfTuningRegulator:
     def history_dicts(self) -> list[dict[str, Any]]:
         """The history as a list of plain dicts."""
         return [asdict(h) for h in self.history]
+
+
+def nested_inner(plant: Plant, q: int) -> np.ndarray:
+    """Entries of the augmented state ``x_tr`` [q] that the learner puts inside the inner clip of a nested
+    saturation: all but the plant's angles and their rates (the state after each angle), so on a cart its
+    position and velocity, and the preview."""
+    angles = np.asarray(plant.angle_indices, dtype=int)
+    return np.setdiff1d(np.arange(q), np.concatenate([angles, angles + 1]))
 
 
 def _tip_cost(plant: Plant, C_r: np.ndarray, sigma_c: float) -> TipTrackingCost:

@@ -102,7 +102,8 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     J, g = (np.asarray(a, dtype=float).ravel() for a in f(theta))
     assert J[0] == pytest.approx(table.mean[0], rel=1e-6)  # summation order differs
     q = plant.n + Hr
-    checked = (0, 2, plant.n, n_theta - 1) + ((q, q + 4, n_theta - 2) if kind == "quadratic" else ())
+    checked = (0, 2, plant.n, n_theta - 1) + {"quadratic": (q, q + 4, n_theta - 2),
+                                               "nested-saturated": (q, n_theta - 2)}.get(kind, ())
     for i in checked:
         e = np.zeros(n_theta)
         e[i] = 1e-6

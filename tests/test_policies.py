@@ -13,6 +13,7 @@ from jax.test_util import check_grads
 
 from gptrack_ctrl.policies import (
     LinearPolicy,
+    NestedSaturatedPolicy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
     SaturatedQuadraticPolicy,
@@ -358,6 +359,69 @@ def test_clipped_quadratic_moments_exact_under_moment_matched_v() -> None:
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
+
+def test_nested_policy_moments_match_monte_carlo() -> None:
+    """Outer bound out of reach: u = K x + clip(G x, ±c) + b, whose moments are exact; the inner clip is active
+    on part of the belief."""
+    rng = np.random.default_rng(24)
+    q = 5
+    inner = [0, 1, 4]
+    K, G = rng.standard_normal((1, q)), 2.0 * rng.standard_normal((1, 3))
+    mean, cov = random_gaussian(rng, q, 0.5, 1.0)
+    c = float(np.sqrt(G[0] @ cov[np.ix_(inner, inner)] @ G[0]))  # the std of w = G x[inner]
+    policy = NestedSaturatedPolicy(K, G, [0.2], [np.log(c)], 1e3, inner=inner)
+    x = rng.multivariate_normal(mean, cov, N_MC)
+    assert 0.2 < float(np.mean(np.abs(x[:, inner] @ G[0]) > c)) < 0.8
+    M, S, C = policy.moments(mean, cov)
+    assert_mc(mc_stats(x, policy(x)), M, S, C)
+
+
+def test_nested_policy_moments_exact_under_moment_matched_v() -> None:
+    """With both bounds active on part of the belief, (M, S, C) are exact for u = clip(v) with (x, v) jointly
+    Gaussian with the exact moments of v (those of the same policy with the outer bound out of reach)."""
+    rng = np.random.default_rng(25)
+    q = 4
+    K, G = rng.standard_normal((1, q)), 2.0 * rng.standard_normal((1, q))  # G on every entry
+    mean, cov = random_gaussian(rng, q, 0.5, 1.0)
+    log_c = [np.log(np.sqrt(G[0] @ cov @ G[0]))]
+    mean_v, cov_v, cov_xv = NestedSaturatedPolicy(K, G, [0.3], log_c, 1e6).moments(mean, cov)
+    u_max = float(np.sqrt(cov_v[0, 0]))
+    policy = NestedSaturatedPolicy(K, G, [0.3], log_c, u_max)
+    assert policy.inner == tuple(range(q))
+    xv = rng.multivariate_normal(np.concatenate([mean, mean_v]), np.block([[cov, cov_xv], [cov_xv.T, cov_v]]),
+                                 size=N_MC)
+    assert 0.05 < float(np.mean(np.abs(xv[:, q]) > u_max)) < 0.95
+    assert_mc(mc_stats(xv[:, :q], np.clip(xv[:, q:], -u_max, u_max)), *policy.moments(mean, cov))
+
+
+def test_nested_policy_from_linear_splits_the_law() -> None:
+    rng = np.random.default_rng(26)
+    linear = SaturatedLinearPolicy(rng.standard_normal((1, 5)), [0.1], 2.0)
+    nested = NestedSaturatedPolicy.from_linear(linear, [0, 1, 4])
+    assert nested.c == pytest.approx(1.0)  # half the input bound by default
+    assert nested.inner == (0, 1, 4) and nested.n_params == 5 + 3 + 2
+    np.testing.assert_array_equal(nested.G[0], linear.K[0, [0, 1, 4]])
+    np.testing.assert_array_equal(nested.K[0], linear.K[0] * [0, 0, 1, 1, 0])
+    np.testing.assert_array_equal(nested.with_params(nested.params).inner, nested.inner)
+    x = 0.3 * rng.standard_normal((200, 5))
+    inside = np.abs(x[:, [0, 1, 4]] @ nested.G[0]) <= nested.c
+    assert 0 < inside.mean() < 1
+    np.testing.assert_allclose(nested(x)[inside], linear(x)[inside], rtol=1e-13)
+    assert not np.allclose(nested(x)[~inside], linear(x)[~inside])
+    wide = NestedSaturatedPolicy.from_linear(linear, [0, 1, 4], c=1e8)  # an inner bound out of reach: the law
+    mean, cov = random_gaussian(rng, 5, 0.5, 0.5)
+    for a, b in zip(wide.moments(mean, cov), linear.moments(mean, cov), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    for bad in ([0, 5], [1, 0], [], [0.5]):
+        with pytest.raises(ValueError, match="inner"):
+            NestedSaturatedPolicy.from_linear(linear, bad)
+    with pytest.raises(ValueError, match="c must be positive"):
+        NestedSaturatedPolicy.from_linear(linear, [0], c=0.0)
+    with pytest.raises(TypeError, match="SaturatedLinearPolicy"):
+        NestedSaturatedPolicy.from_linear(LinearPolicy.random(5, 1, 1.0, rng), [0])
+    with pytest.raises(ValueError, match="one input"):
+        NestedSaturatedPolicy(np.ones((2, 3)), np.ones((1, 3)), [0.0, 0.0], [0.0], 1.0)
+
 def test_clip_moments_gradient_at_zero_variance_is_the_clips() -> None:
     with jax.enable_x64(True):
         for mu, inside in ((0.3, 1.0), (1.7, 0.0)):
@@ -422,12 +486,14 @@ def make_policies(rng: np.random.Generator) -> list:
     return [LinearPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.7),
             QuadraticPolicy.random(4, 2, [2.0, 5.0], rng, scale=0.4),
             SaturatedLinearPolicy(rng.standard_normal((1, 4)), [0.3], 1.5),
-            SaturatedQuadraticPolicy(rng.standard_normal((1, 4)), 0.3 * rng.standard_normal((1, 10)), [0.3], 1.5)]
+            SaturatedQuadraticPolicy(rng.standard_normal((1, 4)), 0.3 * rng.standard_normal((1, 10)), [0.3], 1.5),
+            NestedSaturatedPolicy(rng.standard_normal((1, 4)), 2.0 * rng.standard_normal((1, 3)), [0.3], [np.log(0.8)],
+                                  1.5, inner=[0, 1, 3])]
 
 
 def test_params_round_trip_and_order() -> None:
     rng = np.random.default_rng(11)
-    lin, quad, _, _ = make_policies(rng)
+    lin, quad, *_ = make_policies(rng)
     assert lin.n_params == 2 * 4 + 2 and quad.n_params == 2 * 4 + 2 * 10 + 2
     np.testing.assert_array_equal(lin.params, np.concatenate([lin.K.ravel(), lin.b]))
     np.testing.assert_array_equal(quad.params, np.concatenate([quad.K.ravel(), quad.L.ravel(), quad.b]))
@@ -454,7 +520,8 @@ def test_params_are_read_only_copies() -> None:
         policy.K[0, 0] = 2.0
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
+                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
 def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int) -> None:
     rng = np.random.default_rng(12)
     policy = make_policies(rng)[kind]
@@ -473,7 +540,8 @@ def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int)
     assert isinstance(policy(x), np.ndarray) and policy(x).dtype == np.float64
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
+                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
 def test_jax_moments_inside_scan(kind: int) -> None:
     rng = np.random.default_rng(13)
     policy = make_policies(rng)[kind]
@@ -492,7 +560,8 @@ def test_jax_moments_inside_scan(kind: int) -> None:
         np.testing.assert_allclose(Cs[i], C, rtol=1e-12)
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3], ids=["linear", "quadratic", "saturated", "saturated-quadratic"])
+@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
+                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
 def test_gradients_match_finite_differences(kind: int) -> None:
     """Reverse-mode gradients in the policy's leaves, the mean and the covariance against central differences."""
     rng = np.random.default_rng(14)
@@ -509,7 +578,7 @@ def test_gradients_match_finite_differences(kind: int) -> None:
         check_grads(scalar, (policy, jnp.asarray(mean), jnp.asarray(cov)), order=1, modes=("rev",),
                     eps=1e-6, atol=1e-7, rtol=1e-6)
         grad = jax.grad(scalar)(policy, jnp.asarray(mean), jnp.asarray(cov))
-    assert type(grad) is type(policy) and np.all(np.isfinite(ravel_pytree(grad)[0]))
+        assert type(grad) is type(policy) and np.all(np.isfinite(ravel_pytree(grad)[0]))
 
 
 def test_pure_functions_agree_with_linear_special_case() -> None:

@@ -9,7 +9,13 @@ from gptrack_ctrl._numpy_api import float64
 from gptrack_ctrl.costs import SaturatingCost, tracking_cost
 from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.gp import GPModel, pair_weights
-from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy
+from gptrack_ctrl.policies import (
+    LinearPolicy,
+    NestedSaturatedPolicy,
+    QuadraticPolicy,
+    SaturatedLinearPolicy,
+    SaturatedQuadraticPolicy,
+)
 from gptrack_ctrl.propagate import (
     Belief,
     Problem,
@@ -48,6 +54,8 @@ def make_policy(kind, rng):
         return SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5)
     if kind == "saturated-quadratic":
         return SaturatedQuadraticPolicy(2.0 * lin.K, 0.4 * rng.standard_normal((1, 10)), [0.2], 0.5)
+    if kind == "nested-saturated":
+        return NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5), [0, 2, 3], c=0.2)
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
 
 
@@ -80,7 +88,7 @@ def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None, o
     return np.column_stack([x + delta, xr_next])
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
 def test_one_step_against_monte_carlo(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(1)

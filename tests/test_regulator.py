@@ -6,7 +6,7 @@ import pytest
 
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
 from gptrack_ctrl.plants import CartPole, Plant
-from gptrack_ctrl.policies import SaturatedLinearPolicy
+from gptrack_ctrl.policies import NestedSaturatedPolicy, SaturatedLinearPolicy
 from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.regulator import LearnedTracker, SelfTuningRegulator, load
@@ -247,6 +247,18 @@ def test_default_cartpole_policy_is_the_clipped_law_that_holds_the_model_lq_trac
     (start,) = quadratic.model_lq_policies()
     np.testing.assert_allclose(start.K, -model_lq.K)
     np.testing.assert_array_equal(start.L, 0.0)
+    nested = SelfTuningRegulator(plant, ref, 1, policy="nested-saturated", model_lq_R=[1e-2], progress=False)
+    nested.model = fitted.model
+    (start,) = nested.model_lq_policies()
+    assert isinstance(start, NestedSaturatedPolicy) and start.c == pytest.approx(plant.u_max / 10)
+    assert start.inner == (0, 1, 4)  # cart position and velocity, and the preview: not the pole's angle or rate
+    np.testing.assert_allclose(start.G[0], -model_lq.K[0, [0, 1, 4]])
+    np.testing.assert_allclose(start.K[0, [2, 3]], -model_lq.K[0, [2, 3]])
+    np.testing.assert_array_equal(start.K[0, [0, 1, 4]], 0.0)
+    tracker = LearnedTracker(start, n=plant.n, p=ref.p, Hr=1, dt=plant.dt)
+    loaded = LearnedTracker.load(tracker.save(tmp_path / "nested"))
+    assert loaded.policy.inner == start.inner
+    np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]), np.stack([tracker.action(xi) for xi in x]))
     two_inputs = Plant.from_ode(lambda x, u: ca.vertcat(x[1], u[0] + u[1]), n=2, m=2, dt=0.1, u_max=1.0,
                                 tracking_output=[1.0, 0.0], name="TwoInputs")
     with pytest.raises(ValueError, match="one input"):
