@@ -402,7 +402,7 @@ class SelfTuningRegulator:
         if isinstance(ensemble_states, str):
             if ensemble_states != "auto":
                 raise ValueError(f"ensemble_states must be 'auto' or state indices, got {ensemble_states!r}")
-            ensemble_states = np.asarray(plant.angle_indices, dtype=int) + 1
+            ensemble_states = angle_rates(plant)
         self.ensemble_states = state_indices("ensemble_states", ensemble_states, plant.n)
         if self.model_ensemble and not self.ensemble_states.size:
             raise ValueError("model_ensemble needs ensemble_states: a plant without angles needs explicit states")
@@ -694,8 +694,12 @@ def nested_inner(plant: Plant, q: int) -> np.ndarray:
     """Entries of the augmented state ``x_tr`` [q] that the learner puts inside the inner clip of a nested
     saturation: all but the plant's angles and their rates (the state after each angle), so on a cart its
     position and velocity, and the preview."""
-    angles = np.asarray(plant.angle_indices, dtype=int)
-    return np.setdiff1d(np.arange(q), np.concatenate([angles, angles + 1]))
+    return np.setdiff1d(np.arange(q), np.concatenate([plant.angle_indices, angle_rates(plant)]))
+
+
+def angle_rates(plant: Plant) -> np.ndarray:
+    """Indices of the rates of the plant's angles: the state after each angle, as in the plants here."""
+    return np.asarray(plant.angle_indices, dtype=int) + 1
 
 
 def _tip_cost(plant: Plant, C_r: np.ndarray, sigma_c: float) -> TipTrackingCost:
