@@ -25,7 +25,8 @@ from gptrack_ctrl.sweep import make_executor, run_tasks
 
 #: one change each from the sine linear policy (the learner's cart-pole default until the clipped policy), then
 #: one change each from the clipped one (the last two combine a start spread with faster references), then the
-#: nested saturation from three inner bounds and with faster references; the robust
+#: nested saturation from three inner bounds and with faster references (the cart-pole default), then one
+#: change each from that default; the robust
 #: policy searches also change the training law (they are meant to make a less conservative law safe), and the
 #: final search is added to one of them
 VARIANTS: dict[str, dict] = {
@@ -67,6 +68,11 @@ VARIANTS: dict[str, dict] = {
     "nested saturation, inner bound from 0.5 N": {"policy": "nested-saturated", "nested_c": 0.5, "train_noise": 1.0},
     "nested saturation, inner bound from 1 N, reference noise x1.25": {"policy": "nested-saturated", "nested_c": 1.0,
                                                                         "train_noise": 1.25},
+    # one change each from the nested default (its settings spelled out, so that the rows keep their meaning)
+    "nested default, horizon 4.5 s": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                      "horizon": 4.5},
+    "nested default, cost width 0.18": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                        "sigma_c": 0.18},
 }
 
 

@@ -57,7 +57,9 @@ NMPC_NAME = "NMPC H=20"
 NMPC_SUBSTEPS = 3  # RK4 substeps of the NMPC prediction model (within 1e-4 of the plant's 75)
 #: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-#: a worker that has compiled a few dozen JAX shapes can run out of memory (seen in a 54-fit ablation)
+#: a worker that has compiled a few dozen JAX shapes reaches Linux's limit of memory maps per process
+#: (vm.max_map_count, 65530 by default: XLA's CPU executables hold 1500-2000 maps per learner shape while JAX
+#: caches them) and aborts when LLVM cannot map code (seen in a 54-fit ablation); a fresh worker starts at none
 MAX_TASKS_PER_CHILD = 12
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 

@@ -45,14 +45,16 @@ _QUADRATIC = {cls.kind: cls for cls in (QuadraticPolicy, SaturatedQuadraticPolic
 #: the kinds whose input is clipped at the bound (one input), built from a clipped linear policy
 _CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSaturatedPolicy.kind)
 
-#: per plant: the paper's prediction horizon (s), the policy (on the cart-pole the clipped form of the paper's
-#: linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not), the
+#: per plant: the paper's prediction horizon (s), the policy (on the cart-pole a nested saturation of the
+#: paper's linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not,
+#: and bounding the cart's part of the clipped law keeps some input for the pole after fast reference moves),
+#: the training references' noise scale per policy (faster moves than the class's for the nested policy), the
 #: states the GP sees (a cart's dynamics do not depend on where on the track it is, so its position is left
 #: out) and the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
-               "model_lq_R": (1e-3, 3e-3, 1e-2)},
+    CartPole: {"horizon": 3.0, "policy": "nested-saturated", "train_noise": {"nested-saturated": 1.25},
+               "state_inputs": (1, 2, 3), "x0_std": 0.1, "model_lq_R": (1e-3, 3e-3, 1e-2)},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -186,7 +188,7 @@ class SelfTuningRegulator:
         Preview samples.
     policy : {"linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"}, optional
         Policy structure; by default the plant's (``PAPER_SETTINGS``): the paper's quadratic policy on the
-        double cart-pole, the clipped linear one on the cart-pole (the paper's is the sine linear).
+        double cart-pole, the nested saturated one on the cart-pole (the paper's is the sine linear).
         ``"linear"``/``"quadratic"``: the paper's sine-squashed policies. ``"saturated"``:
         ``u = clip(K x_tr + b, -u_max, u_max)`` (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the
         form of the LQ tracker;
@@ -223,12 +225,14 @@ class SelfTuningRegulator:
         cost is averaged over both start beliefs). References without a stationary law use their own.
     train_spread : float
         Scale of the standard deviation of the stationary law used for training, ``r_0 ~ N(0, s^2 Sigma)``.
-    train_noise : float
+    train_noise : float, optional
         Scale of the reference filter's noise input in training: the rollouts track, and the belief
         propagation predicts, references with ``B_f`` scaled by this factor (faster reference moves than the
         reference class's for values above 1). ``Sigma`` of ``train_spread`` stays the class's own, so a
         stationary-start training reference also widens over the rollout, towards ``train_noise^2 Sigma``.
-        No effect on a noise-free filter (``B_f = 0``, the sinusoid). 1 (default): the class's filter.
+        No effect on a noise-free filter (``B_f = 0``, the sinusoid). By default the plant's for the policy
+        (``PAPER_SETTINGS``): 1.25 for the nested saturated policy on the cart-pole, where it makes the falls
+        after fast reference moves rarer, and 1 (the class's filter) otherwise.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.
@@ -319,7 +323,7 @@ class SelfTuningRegulator:
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
                  warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
-                 train_spread: float = 1.0, train_noise: float = 1.0,
+                 train_spread: float = 1.0, train_noise: float | None = None,
                  state_inputs: Any = "auto", model_lq_R: Any = None, nested_c: float | None = None,
                  observation_noise: Any = "none",
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
@@ -365,6 +369,8 @@ class SelfTuningRegulator:
             raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
+        if train_noise is None:
+            train_noise = paper.get("train_noise", {}).get(policy, 1.0)
         if not (np.isfinite(train_noise) and train_noise > 0):
             raise ValueError(f"train_noise must be positive, got {train_noise}")
         self.train_noise = float(train_noise)

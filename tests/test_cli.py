@@ -12,7 +12,7 @@ def test_compare_writes_table_figure_and_controllers(tmp_path, capsys):
     assert main(["compare", "--iterations", "1", "--n-eval", "2", "--seconds", "3", "--Hr", "2",
                  "--out", str(tmp_path), "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "| controller | average stage cost | std. error | falls |" in out and "learned saturated" in out
+    assert "| controller | average stage cost | std. error | falls |" in out and "learned nested-saturated" in out
     summary = json.loads((tmp_path / "compare.json").read_text())
     assert summary["Hr"] == 2 and len(summary["mean"]) == 3 and len(summary["history"]) == 2
     assert summary["falls"][2] == 2  # the zero input drops the pole on both references
@@ -32,7 +32,7 @@ def test_help_shows_defaults_without_rst(monkeypatch, capsys):
     assert info.value.code == 0 and "``" not in text and ":class:" not in text
     for default in ("(default: 3)", "(default: 8)", "(default: 20)", "(default: 30.0)", "(default: gptrack_out)"):
         assert default in text
-    assert "default: saturated on the cartpole" in " ".join(text.split()) and "(default: None)" not in text
+    assert "default: nested-saturated on the cartpole" in " ".join(text.split()) and "(default: None)" not in text
     assert main([]) == 0 and "compare" in capsys.readouterr().out
 
 
@@ -61,12 +61,12 @@ def test_bad_options_are_argparse_errors_before_any_work(monkeypatch, capsys, ar
     assert info.value.code == 2 and message in capsys.readouterr().err
 
 
-def test_double_cartpole_learns_the_papers_quadratic_policy_and_the_cartpole_its_clipped_linear_one():
+def test_double_cartpole_learns_the_papers_quadratic_policy_and_the_cartpole_its_nested_saturated_one():
     args = build_parser().parse_args(["compare", "--plant", "double", "--quiet"])
     plant, reference, Hr = paper_problem("double")
     assert learner(args, plant, reference, Hr).policy_kind == "quadratic"
     args = build_parser().parse_args(["compare", "--quiet"])
-    assert learner(args, *paper_problem("cartpole")[:2], 3).policy_kind == "saturated"
+    assert learner(args, *paper_problem("cartpole")[:2], 3).policy_kind == "nested-saturated"
     args = build_parser().parse_args(["compare", "--quiet", "--policy", "linear"])
     assert learner(args, *paper_problem("cartpole")[:2], 3).policy_kind == "linear"
     with pytest.raises(ValueError, match="unknown plant"):

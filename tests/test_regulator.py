@@ -160,8 +160,12 @@ def test_training_reference_noise_scale(problem):
     model, and leaves their initial laws and the reference class alone."""
     plant, ref = problem
     default = SelfTuningRegulator(plant, ref, 1, progress=False)
-    assert default.model_reference is default.train_references[0] and default.train_noise == 1.0
-    np.testing.assert_array_equal(default.model_reference.B_f, ref.B_f)
+    assert default.policy_kind == "nested-saturated" and default.train_noise == 1.25   # the cart-pole's
+    assert default.model_reference is default.train_references[0]
+    np.testing.assert_allclose(default.model_reference.B_f, 1.25 * ref.B_f)
+    clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False)
+    assert clipped.train_noise == 1.0
+    np.testing.assert_array_equal(clipped.model_reference.B_f, ref.B_f)
     stc = SelfTuningRegulator(plant, ref, 3, train_noise=1.5, progress=False)
     (train,) = stc.train_references
     assert train.B_f[0, 0] == pytest.approx(1.5 * ref.B_f[0, 0]) and train.A_f[0, 0] == ref.A_f[0, 0]
@@ -221,33 +225,23 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     assert len(stc.model_lq_policies()) == 3
 
 
-def test_default_cartpole_policy_is_the_clipped_law_that_holds_the_model_lq_tracker(problem, fitted, tmp_path):
+def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_tracker(problem, fitted, tmp_path):
     plant, ref = problem
-    assert isinstance(fitted.controller.policy, SaturatedLinearPolicy)
-    stc = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
-    stc.model = fitted.model
-    (start,) = stc.model_lq_policies()
+    assert isinstance(fitted.controller.policy, NestedSaturatedPolicy)
     c = plant.tracking_output
     model_lq = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=1e-2, reference=ref,
-                                 horizon=stc.H, u_max=plant.u_max)
+                                 horizon=20, u_max=plant.u_max)
+    clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=[1e-2], progress=False)
+    clipped.model = fitted.model
+    (start,) = clipped.model_lq_policies()
     assert isinstance(start, SaturatedLinearPolicy)
     np.testing.assert_allclose(start.K, -model_lq.K)               # the clipped LQ law, not its sine image
-    lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
-                           u_max=plant.u_max)
-    table = evaluate({"learned": fitted.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
-    assert table.falls.sum() == 0 and table["learned"] < 1.1 * table["LQ"], table.to_markdown()
-    path = fitted.controller.save(tmp_path / "saturated")
-    x = np.random.default_rng(8).standard_normal((20, fitted.q))
-    loaded = LearnedTracker.load(path)
-    assert isinstance(loaded.policy, SaturatedLinearPolicy)
-    np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]),
-                                  np.stack([fitted.controller.action(xi) for xi in x]))
     quadratic = SelfTuningRegulator(plant, ref, 1, policy="saturated-quadratic", model_lq_R=[1e-2], progress=False)
     quadratic.model = fitted.model
     (start,) = quadratic.model_lq_policies()
     np.testing.assert_allclose(start.K, -model_lq.K)
     np.testing.assert_array_equal(start.L, 0.0)
-    nested = SelfTuningRegulator(plant, ref, 1, policy="nested-saturated", model_lq_R=[1e-2], progress=False)
+    nested = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
     nested.model = fitted.model
     (start,) = nested.model_lq_policies()
     assert isinstance(start, NestedSaturatedPolicy) and start.c == pytest.approx(plant.u_max / 10)
@@ -255,10 +249,15 @@ def test_default_cartpole_policy_is_the_clipped_law_that_holds_the_model_lq_trac
     np.testing.assert_allclose(start.G[0], -model_lq.K[0, [0, 1, 4]])
     np.testing.assert_allclose(start.K[0, [2, 3]], -model_lq.K[0, [2, 3]])
     np.testing.assert_array_equal(start.K[0, [0, 1, 4]], 0.0)
-    tracker = LearnedTracker(start, n=plant.n, p=ref.p, Hr=1, dt=plant.dt)
-    loaded = LearnedTracker.load(tracker.save(tmp_path / "nested"))
-    assert loaded.policy.inner == start.inner
-    np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]), np.stack([tracker.action(xi) for xi in x]))
+    lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    table = evaluate({"learned": fitted.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
+    assert table.falls.sum() == 0 and table["learned"] < 1.1 * table["LQ"], table.to_markdown()
+    x = np.random.default_rng(8).standard_normal((20, fitted.q))
+    loaded = LearnedTracker.load(fitted.controller.save(tmp_path / "nested"))
+    assert isinstance(loaded.policy, NestedSaturatedPolicy) and loaded.policy.inner == (0, 1, 4)
+    np.testing.assert_array_equal(np.stack([loaded.action(xi) for xi in x]),
+                                  np.stack([fitted.controller.action(xi) for xi in x]))
     two_inputs = Plant.from_ode(lambda x, u: ca.vertcat(x[1], u[0] + u[1]), n=2, m=2, dt=0.1, u_max=1.0,
                                 tracking_output=[1.0, 0.0], name="TwoInputs")
     with pytest.raises(ValueError, match="one input"):
