@@ -48,13 +48,15 @@ _CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSat
 #: per plant: the paper's prediction horizon (s), the policy (on the cart-pole a nested saturation of the
 #: paper's linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not,
 #: and bounding the cart's part of the clipped law keeps some input for the pole after fast reference moves),
-#: the training references' noise scale per policy (faster moves than the class's for the nested policy), the
-#: states the GP sees (a cart's dynamics do not depend on where on the track it is, so its position is left
-#: out) and the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
-#: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates)
+#: the states the GP sees (a cart's dynamics do not depend on where on the track it is, so its position is left
+#: out), the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
+#: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates), and
+#: settings that hold for one policy only ("per_policy": the nested cart-pole learner trains on references
+#: that move 1.25 times faster than the class's, over a 4.5 s horizon, which kept it from every fall measured)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
-    CartPole: {"horizon": 3.0, "policy": "nested-saturated", "train_noise": {"nested-saturated": 1.25},
-               "state_inputs": (1, 2, 3), "x0_std": 0.1, "model_lq_R": (1e-3, 3e-3, 1e-2)},
+    CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
+               "model_lq_R": (1e-3, 3e-3, 1e-2),
+               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": 1.25}}},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -198,7 +200,9 @@ class SelfTuningRegulator:
         cart: its position and velocity, and the preview), ``c`` learned from ``nested_c``. The clipped ones take
         one input.
     horizon : float, optional
-        Prediction horizon in seconds (``round(horizon / dt)`` steps); the paper's by default.
+        Prediction horizon in seconds (``round(horizon / dt)`` steps); by default the paper's (3 s on the
+        cart-pole, 5 s on the double cart-pole), except for the nested saturated policy on the cart-pole:
+        4.5 s, where it was better than 3 s at every preview length measured and dropped no pole.
     cost : {"tip", "quadratic-form"} or cost object, optional
         Learning cost on the augmented state. ``"tip"`` (default): the saturating cost of the exact Euclidean
         tip-to-reference distance (:class:`~gptrack_ctrl.costs.TipTrackingCost`), the quantity the
@@ -340,6 +344,7 @@ class SelfTuningRegulator:
             raise ValueError(f"reference.S maps to {reference.n} states, the plant has n = {plant.n}")
         paper = PAPER_SETTINGS.get(type(plant), {"horizon": 3.0, "policy": "linear"})
         policy = paper["policy"] if policy is None else policy
+        paper = {**paper, **paper.get("per_policy", {}).get(policy, {})}
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
         if policy in _CLIPPED and plant.m != 1:
@@ -370,7 +375,7 @@ class SelfTuningRegulator:
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
         if train_noise is None:
-            train_noise = paper.get("train_noise", {}).get(policy, 1.0)
+            train_noise = paper.get("train_noise", 1.0)
         if not (np.isfinite(train_noise) and train_noise > 0):
             raise ValueError(f"train_noise must be positive, got {train_noise}")
         self.train_noise = float(train_noise)

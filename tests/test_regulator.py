@@ -42,7 +42,7 @@ def test_history_is_consistent(fitted):
         assert cur.n_data == prev.n_data + fitted.rollout_steps
     assert sum(t.T for t in fitted.rollouts) == fitted.initial_steps + 8 * fitted.rollout_steps
     assert len(fitted.rollouts) == fitted.initial_episodes + 8 == 16
-    assert fitted.initial_steps * CartPole().dt == pytest.approx(6.0) and fitted.H == 20
+    assert fitted.initial_steps * CartPole().dt == pytest.approx(6.0) and fitted.H == 30   # the nested policy's
     assert all(np.isfinite(r.predicted_cost) and 0 <= r.predicted_cost <= 1 for r in h[1:])
     assert all(r.gp_seconds > 0 and r.policy_seconds > 0 for r in h[1:])
     assert fitted.model.gp.N == h[-1].n_data
@@ -164,7 +164,8 @@ def test_training_reference_noise_scale(problem):
     assert default.model_reference is default.train_references[0]
     np.testing.assert_allclose(default.model_reference.B_f, 1.25 * ref.B_f)
     clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False)
-    assert clipped.train_noise == 1.0
+    assert clipped.train_noise == 1.0 and clipped.H == 20 and default.H == 30   # 3 s (the paper's) and 4.5 s
+    assert SelfTuningRegulator(plant, ref, 1, horizon=3.0, progress=False).H == 20
     np.testing.assert_array_equal(clipped.model_reference.B_f, ref.B_f)
     stc = SelfTuningRegulator(plant, ref, 3, train_noise=1.5, progress=False)
     (train,) = stc.train_references
@@ -229,8 +230,12 @@ def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_track
     plant, ref = problem
     assert isinstance(fitted.controller.policy, NestedSaturatedPolicy)
     c = plant.tracking_output
-    model_lq = design_lq_tracker(fitted.model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=1e-2, reference=ref,
-                                 horizon=20, u_max=plant.u_max)
+
+    def model_lq_law(H):
+        return design_lq_tracker(fitted.model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=1e-2, reference=ref,
+                                 horizon=H, u_max=plant.u_max)
+
+    model_lq = model_lq_law(20)                                    # the clipped learners' 3 s horizon
     clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=[1e-2], progress=False)
     clipped.model = fitted.model
     (start,) = clipped.model_lq_policies()
@@ -244,6 +249,7 @@ def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_track
     nested = SelfTuningRegulator(plant, ref, 1, model_lq_R=[1e-2], progress=False)
     nested.model = fitted.model
     (start,) = nested.model_lq_policies()
+    model_lq = model_lq_law(nested.H)                              # its 4.5 s horizon
     assert isinstance(start, NestedSaturatedPolicy) and start.c == pytest.approx(plant.u_max / 10)
     assert start.inner == (0, 1, 4)  # cart position and velocity, and the preview: not the pole's angle or rate
     np.testing.assert_allclose(start.G[0], -model_lq.K[0, [0, 1, 4]])
