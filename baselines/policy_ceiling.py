@@ -7,7 +7,7 @@ from rest, with the evaluation's initial-state spread and noise held fixed (comm
 rollouts are one CasADi graph of the plant's own discrete map, so the gradient is exact; L-BFGS-B starts from
 the best-R LQ tracker (``LinearPolicy.from_lq``; with ``--policies saturated``, the clipped linear class
 ``u = clip(K x_tr + b, -u_max, u_max)``, which holds that tracker itself; with ``nested-saturated``, the
-nested saturation ``u = clip(K x_tr + clip(G x_tr, ±c) + b, ±u_max)``, from that law split as the learner
+nested saturation ``u = clip(K x_tr + clip(G x_tr[inner], ±c) + b, ±u_max)``, from that law split as the learner
 splits it, with ``c = u_max / 2``). In the graph a dropped link is
 absorbing at cost 1 (the evaluation scores a fall near 1 per step), so the objective equals the evaluation's on
 rollouts without falls.
@@ -236,10 +236,11 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
                                 pad_Hr=args.Hr_max)
     start = LinearPolicy.from_lq(lq)
     q, u_max = start.q, float(np.asarray(plant.u_max).ravel()[0])
+    inner = nested_inner(plant, q)
     theta0 = {"linear": start.params, "quadratic": QuadraticPolicy.from_linear(start).params,
               "saturated": SaturatedLinearPolicy.from_lq(lq).params,
               "nested-saturated": NestedSaturatedPolicy.from_linear(  # split as the learner splits it
-                  SaturatedLinearPolicy.from_lq(lq), nested_inner(plant, q)).params,
+                  SaturatedLinearPolicy.from_lq(lq), inner).params,
               }[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
@@ -256,8 +257,7 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
 
     J0 = fun(theta0)[0]
     res = minimize(fun, theta0, jac=True, method="L-BFGS-B", options={"maxiter": args.maxiter})
-    best = LearnedTracker(as_policy(kind, res.x, q, u_max, nested_inner(plant, q)), n=plant.n, p=reference.p, Hr=Hr,
-                          dt=plant.dt)
+    best = LearnedTracker(as_policy(kind, res.x, q, u_max, inner), n=plant.n, p=reference.p, Hr=Hr, dt=plant.dt)
     table = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference, args.n_eval, T_eval,
                      np.random.default_rng(args.eval_seed + 1))
     steps = evaluate({"LQ H=20": lq, "ceiling": best}, plant, reference.stationary(), args.n_eval, T_eval,

@@ -73,13 +73,13 @@ def ceiling():
         sys.path.remove(str(BASELINES))
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "nested-saturated"])
 def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exact(ceiling, kind):
     """The CasADi rollouts replay evaluate()'s references, starts and noise: same cost, exact gradient."""
     from gptrack_ctrl.cli import paper_problem
     from gptrack_ctrl.lq import design_lq_tracker
-    from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy
-    from gptrack_ctrl.regulator import LearnedTracker
+    from gptrack_ctrl.policies import LinearPolicy, NestedSaturatedPolicy, QuadraticPolicy, SaturatedLinearPolicy
+    from gptrack_ctrl.regulator import LearnedTracker, nested_inner
     from gptrack_ctrl.simulate import evaluate
 
     plant, reference, _ = paper_problem("cartpole")
@@ -88,12 +88,15 @@ def test_policy_ceiling_objective_is_the_evaluation_cost_and_its_gradient_is_exa
     lq = design_lq_tracker(plant.linearize(), Hr, Q=np.outer(c, c), R=3e-3, reference=reference, horizon=20,
                            u_max=plant.u_max)
     theta = LinearPolicy.from_lq(lq).params
+    inner = nested_inner(plant, plant.n + Hr)
     if kind == "saturated":
         theta = SaturatedLinearPolicy.from_lq(lq).params
+    if kind == "nested-saturated":  # an inner bound of 1 N, active on part of the rollouts
+        theta = NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy.from_lq(lq), inner, c=1.0).params
     if kind == "quadratic":
         theta = QuadraticPolicy.from_linear(LinearPolicy.from_lq(lq)).params
         theta = theta + 0.02 * np.random.default_rng(0).standard_normal(theta.size)
-    policy = ceiling.as_policy(kind, theta, plant.n + Hr, plant.u_max)
+    policy = ceiling.as_policy(kind, theta, plant.n + Hr, plant.u_max, inner)
     table = evaluate([LearnedTracker(policy, n=plant.n, p=1, Hr=Hr, dt=plant.dt)], plant, reference, n, T,
                      np.random.default_rng(3))
     rollouts = ceiling.draw_rollouts(plant, reference, n, T, Hr, np.random.default_rng(3))
