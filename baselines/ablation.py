@@ -73,6 +73,8 @@ VARIANTS: dict[str, dict] = {
                                       "horizon": 4.5},
     "nested default, cost width 0.18": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
                                         "sigma_c": 0.18},
+    "nested default (4.5 s), 50 search iterations": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                      "train_noise": 1.25, "horizon": 4.5, "opt_maxiter": 50},
 }
 
 

@@ -128,7 +128,9 @@ def learned_task(Hr: int, policy: str, seed: int, iterations: int, n_eval: int, 
         t0 = time.perf_counter()
         plant, reference, _ = paper_problem("cartpole")
         T = round(seconds / plant.dt)
-        stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
+        # one thread per task, as the sweep runs one task per core (the controller does not depend on it)
+        stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False,
+                                  **{"search_workers": 1, **options})
         stc.fit(iterations=iterations, rng=np.random.default_rng(seed))
         record = {"kind": "learned", "Hr": Hr, "controller": policy, "seed": seed, "options": dict(options)}
         record.update(_evaluate_both(policy, stc.controller, plant, reference, n_eval, T, eval_seed))

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -12,6 +14,7 @@ import scipy.optimize
 from tqdm.auto import tqdm
 
 from ._checks import check_rng, nonnegative_float, positive_int
+from ._numpy_api import float64
 from .costs import StageCost
 from .policies import Policy
 from .propagate import long_term_cost
@@ -65,7 +68,7 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
                     perturbations: object = None, obs_noise_var: object = None, input_weight: float = 0.0,
-                    delta_scales: object = None, progress: bool = False) -> OptimizationResult:
+                    delta_scales: object = None, progress: bool | str = False) -> OptimizationResult:
     """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
 
     With ``perturbations`` ``eps`` [P, n_params] the objective is the perturbation-robust cost
@@ -106,8 +109,8 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
     delta_scales : array_like [S, n], optional
         Increment scales of the model ensemble; ``None`` (default): the GP alone. ``value`` and
         ``initial_value`` are then ensemble means.
-    progress : bool
-        Show a progress bar over function evaluations.
+    progress : bool or str
+        Show a progress bar over function evaluations; a string is its label (default "policy search").
 
     Returns
     -------
@@ -158,7 +161,8 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
 
     initial = objective(theta0, False)
     best_theta, best_value = theta0.copy(), initial
-    bar = tqdm(desc="policy search", unit="eval", disable=not progress, leave=False)
+    bar = tqdm(desc=progress if isinstance(progress, str) else "policy search", unit="eval", disable=not progress,
+               leave=False)
     u_max = np.asarray(policy.u_max, dtype=float)
     # above any finite value: V <= H (upper_bound + rho |u_max|^2), every policy here being bounded by u_max
     fail_value = float(H) * (bound + nonnegative_float("input_weight", input_weight) * float(u_max @ u_max)) + 1.0
@@ -194,3 +198,65 @@ def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost
     bar.close()
     return OptimizationResult(policy.with_params(best_theta), float(best_value), float(initial), runs,
                               time.perf_counter() - t0)
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS reports one, else ``os.cpu_count()``)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def optimize_from_starts(starts: list[Policy], model: Any, reference: LinearReference, cost: StageCost,
+                         mean0: object, cov0: object, H: int, *, workers: int | None = None,
+                         rng: np.random.Generator | None = None, progress: bool = False,
+                         **options: Any) -> list[OptimizationResult | FloatingPointError]:
+    """:func:`optimize_policy` from each of several starts, the searches run concurrently in threads.
+
+    One evaluation of the expected cost keeps about one core busy, and the compiled JAX programs release the
+    interpreter while they run, so on a machine with two or more cores two searches take about the time of one.
+    Each search is deterministic given its start: with ``restarts`` each gets its own child of ``rng``
+    (``rng.spawn``), so the result does not depend on ``workers`` or on the order in which threads run.
+
+    Parameters
+    ----------
+    starts : list of Policy
+        Initial policies, one search each.
+    model, reference, cost, mean0, cov0, H
+        As for :func:`optimize_policy`.
+    workers : int, optional
+        Threads; ``None`` (default): one per start, at most :func:`available_cpus`. ``1`` runs the searches
+        one after the other in this thread.
+    rng : numpy.random.Generator, optional
+        Parent of the searches' generators (needed with ``restarts > 0``); it is not advanced.
+    progress : bool
+        A progress bar per search, labelled with its start's number.
+    **options
+        The other keyword arguments of :func:`optimize_policy` (``maxiter``, ``restarts``, ``perturbations``,
+        ...), the same for every search.
+
+    Returns
+    -------
+    list
+        Per start, in order: its :class:`OptimizationResult`, or the :class:`FloatingPointError` that stopped
+        it (a start whose expected cost cannot be evaluated), for the caller to report.
+    """
+    if not starts:
+        return []
+    workers = min(len(starts), available_cpus()) if workers is None else positive_int("workers", workers)
+    rngs = [None] * len(starts) if rng is None else check_rng("rng", rng).spawn(len(starts))
+
+    def search(i: int) -> OptimizationResult | FloatingPointError:
+        label = (f"policy search {i + 1}/{len(starts)}" if len(starts) > 1 else True) if progress else False
+        try:
+            return optimize_policy(starts[i], model, reference, cost, mean0, cov0, H, rng=rngs[i], progress=label,
+                                   **options)
+        except FloatingPointError as exc:
+            return exc
+
+    if workers == 1:
+        return [search(i) for i in range(len(starts))]
+    # BLAS thread limits are process-wide: hold one for the whole block, so that the threads' own scopes
+    # neither overlap with the caller's setting nor restore it while another search still runs
+    with float64(), ThreadPoolExecutor(max_workers=workers, thread_name_prefix="policy-search") as pool:
+        return list(pool.map(search, range(len(starts))))

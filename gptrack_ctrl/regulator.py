@@ -22,7 +22,7 @@ from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .gp import GPOptimizationWarning
 from .lq import LQTracker, design_lq_tracker
-from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_policy
+from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_from_starts
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     POLICY_TYPES,
@@ -293,6 +293,10 @@ class SelfTuningRegulator:
         interaction); recorded as one more :attr:`history` entry without a rollout (realised cost NaN).
     gp_restarts, opt_maxiter, opt_restarts : int
         GP training restarts, L-BFGS-B iterations and restarts of the policy search.
+    search_workers : int, optional
+        Threads for the policy searches of one iteration (one from the current policy, one from the model-LQ
+        start), which run side by side: ``None`` (default) one per search up to the CPUs available, ``1`` one
+        after the other. The learned controller does not depend on it. In a sweep of one process per core, 1.
     sparse_above, n_inducing : int
         Above ``sparse_above`` training pairs the dynamics model is the FITC sparse GP with ``n_inducing``
         inducing inputs drawn from the data (``None``: always the exact GP). The propagation's cost then
@@ -334,6 +338,7 @@ class SelfTuningRegulator:
                  robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
+                 search_workers: int | None = None,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
                  progress: bool = True) -> None:
         if not isinstance(plant, Plant):
@@ -435,6 +440,7 @@ class SelfTuningRegulator:
         self.gp_restarts = positive_int("gp_restarts", gp_restarts, minimum=0)
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
+        self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
         self.sparse_above = None if sparse_above is None else positive_int("sparse_above", sparse_above)
         self.n_inducing = positive_int("n_inducing", n_inducing)
         self.optimize_inducing = bool(optimize_inducing)
@@ -654,6 +660,7 @@ class SelfTuningRegulator:
     def _improve(self, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator) -> OptimizationResult | None:
         """Policy search from the current policy and from the best model-LQ start; the lower cost wins.
 
+        The searches run side by side on ``search_workers`` threads; the result's ``seconds`` is their wall time.
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
         perturbations = self.perturbations(self._policy.params.size, rng)
@@ -671,22 +678,21 @@ class SelfTuningRegulator:
                     values.append(np.inf)
             if np.isfinite(min(values)):
                 starts.append(candidates[int(np.argmin(values))])
-        best, seconds = None, 0.0
-        for start in starts:
-            try:
-                result = optimize_policy(start, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
-                                         maxiter=self.opt_maxiter, restarts=self.opt_restarts, rng=rng,
-                                         perturbations=perturbations, obs_noise_var=obs_noise_var,
-                                         input_weight=self.input_weight, delta_scales=delta_scales,
-                                         progress=self.progress)
-            except FloatingPointError as exc:
-                warnings.warn(f"policy search failed ({exc}); keeping the last good policy",
+        t0 = time.perf_counter()
+        results = optimize_from_starts(starts, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
+                                       workers=self.search_workers, rng=rng, maxiter=self.opt_maxiter,
+                                       restarts=self.opt_restarts, perturbations=perturbations,
+                                       obs_noise_var=obs_noise_var, input_weight=self.input_weight,
+                                       delta_scales=delta_scales, progress=self.progress)
+        best = None
+        for result in results:
+            if isinstance(result, FloatingPointError):
+                warnings.warn(f"policy search failed ({result}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)
                 continue
-            seconds += result.seconds
             if best is None or result.value < best.value:
                 best = result
-        return None if best is None else replace(best, seconds=seconds)
+        return None if best is None else replace(best, seconds=time.perf_counter() - t0)
 
     def history_table(self) -> str:
         """The learning history as Markdown."""

@@ -37,6 +37,27 @@ def test_ablation_builds_one_learned_task_per_variant_hr_and_seed(scripts):
         ("saturated", '{"horizon": 6.0}')}  # the variant's policy is the task's, not a learner option
 
 
+def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path):
+    sys.path.insert(0, str(BASELINES))
+    try:
+        import fit_time
+    finally:
+        sys.path.remove(str(BASELINES))
+    options = '{"horizon": 0.6, "opt_maxiter": 4, "initial_seconds": 1.5, "initial_episodes": 2}'
+    hashes = []
+    for workers in ("1", "2"):
+        out = tmp_path / workers
+        assert fit_time.main(["--Hr", "2", "--seeds", "0", "3", "--iterations", "1", "--search-workers", workers,
+                              "--learner-options", options, "--out", str(out)]) == 0
+        records = json.loads((out / "fit_time.json").read_text())["records"]
+        assert [(r["Hr"], r["seed"], r["policy"]) for r in records] == [(2, 0, "nested-saturated"),
+                                                                       (2, 3, "nested-saturated")]
+        assert all(r["fit_s"] >= r["search_s"] > 0 and len(r["history"]) == 2 for r in records)
+        assert "median fit" in (out / "fit_time.md").read_text()
+        hashes.append([r["params_sha1"] for r in records])
+    assert hashes[0] == hashes[1] and hashes[0][0] != hashes[0][1]
+
+
 def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(tmp_path):
     sys.path.insert(0, str(BASELINES))
     try:

@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info
 
 from gptrack_ctrl.costs import TipTrackingCost, tracking_cost
 from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.lq import design_lq_tracker
-from gptrack_ctrl.optimize import optimize_policy
+from gptrack_ctrl.optimize import optimize_from_starts, optimize_policy
 from gptrack_ctrl.plants import CartPole
 from gptrack_ctrl.policies import LinearPolicy, QuadraticPolicy
 from gptrack_ctrl.propagate import long_term_cost
@@ -108,6 +109,44 @@ def test_ensemble_objective_is_the_mean_over_scaled_models(setup):
     for bad in (np.ones(4), -rows, np.ones((0, 4))):
         with pytest.raises(ValueError, match="delta_scales"):
             optimize_policy(policy, model, ref, cost, mean0, cov0, H, restarts=0, delta_scales=bad)
+
+
+def _blas_threads():
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+
+def test_searches_side_by_side_equal_searches_one_after_the_other(setup, monkeypatch):
+    """Threads change only the wall time: each start's search, with its own child of the rng, gives the same
+    policy and value bit for bit; the process's BLAS thread setting is left as it was; a search stopped by a
+    non-finite propagation comes back as its error."""
+    plant, ref, model, mean0, cov0 = setup
+    lq, cost = lq_start(plant, ref)
+    bad = lq.with_params(2 * lq.params)
+
+    def search(start, *args, **kwargs):
+        if start is bad:
+            raise FloatingPointError("long_term_cost: the propagation produced NaN/inf")
+        return optimize_policy(start, *args, **kwargs)
+
+    monkeypatch.setattr("gptrack_ctrl.optimize.optimize_policy", search)
+    starts = [lq, LinearPolicy.random(5, 1, plant.u_max, np.random.default_rng(2), 0.1), bad]
+    blas = _blas_threads()
+    options = {"maxiter": 8, "restarts": 1}
+    side = optimize_from_starts(starts, model, ref, cost, mean0, cov0, H, workers=3, rng=np.random.default_rng(3),
+                                **options)
+    assert _blas_threads() == blas
+    serial = optimize_from_starts(starts, model, ref, cost, mean0, cov0, H, workers=1,
+                                  rng=np.random.default_rng(3), **options)
+    alone = optimize_policy(starts[1], model, ref, cost, mean0, cov0, H, rng=np.random.default_rng(3).spawn(3)[1],
+                            **options)
+    for a, b in [(side[0], serial[0]), (side[1], serial[1]), (side[1], alone)]:
+        np.testing.assert_array_equal(a.policy.params, b.policy.params)
+        assert a.value == b.value and a.runs == b.runs
+    assert side[1].value < side[1].initial_value
+    assert isinstance(side[2], FloatingPointError) and isinstance(serial[2], FloatingPointError)
+    assert optimize_from_starts([], model, ref, cost, mean0, cov0, H) == []
+    with pytest.raises(ValueError, match="workers"):
+        optimize_from_starts(starts, model, ref, cost, mean0, cov0, H, workers=0)
 
 
 def test_bad_arguments(setup):

@@ -66,7 +66,9 @@ def test_same_seed_same_controller(problem):
     plant, ref = problem
     kwargs = dict(progress=False, initial_seconds=3.0, rollout_seconds=1.5, opt_maxiter=15, horizon=1.5)
     a = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
-    b = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
+    # the same again with the two policy searches of each iteration one after the other instead of side by side
+    b = SelfTuningRegulator(plant, ref, 2, search_workers=1, **kwargs).fit(iterations=1,
+                                                                          rng=np.random.default_rng(5))
     np.testing.assert_array_equal(a.controller.policy.params, b.controller.policy.params)
     np.testing.assert_array_equal(a.rollouts[-1].x, b.rollouts[-1].x)
     # 20 random-input steps in 8 short episodes, then one rollout; Hr = 2 does not add steps
@@ -200,7 +202,7 @@ def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
         seen.append(reference)
         raise FloatingPointError("stub")
 
-    monkeypatch.setattr(regulator, "optimize_policy", record)
+    monkeypatch.setattr("gptrack_ctrl.optimize.optimize_policy", record)  # what each search thread calls
     stc = SelfTuningRegulator(plant, ref, 2, train_noise=1.5, model_lq_R=(), progress=False)
     stc._policy = stc._initial_policy(np.random.default_rng(0))
     with pytest.warns(regulator.PolicyOptimizationWarning):
@@ -298,6 +300,8 @@ def test_bad_inputs_raise(problem):
         SelfTuningRegulator(plant, ref, 1, policy="cubic")
     with pytest.raises(ValueError, match="horizon must be positive"):
         SelfTuningRegulator(plant, ref, 1, horizon=-1.0)
+    with pytest.raises(ValueError, match="search_workers"):
+        SelfTuningRegulator(plant, ref, 1, search_workers=0)
     with pytest.raises(ValueError, match="maps to 6 states"):
         SelfTuningRegulator(plant, LinearReference.first_order(0.9, 0.5, cart_position_map(6)), 1)
     with pytest.raises(TypeError, match="Generator, an int seed or None"):
