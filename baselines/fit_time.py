@@ -4,12 +4,12 @@ Fits the default learner (``SelfTuningRegulator(plant, reference, Hr).fit(rng=se
 8 iterations) for every preview length and seed, one after the other in this process, with JAX's persistent
 compilation cache on as in ``gptrack-ctrl compare``. The first fit of each preview length includes whatever
 compilation the cache did not hold; the order is Hr-major, so the second seed of a shape reuses its programs.
-Per fit it reports the wall time, the process CPU time (above the wall time when the policy searches run side
-by side), the time in GP training and in the policy search, and the policy's parameters' hash, which must not
-change with ``--search-workers``. Writes ``OUT/fit_time.md`` (printed) and ``OUT/fit_time.json``.
+Per fit it reports the wall time, the CPU time of all the process's threads, the time in GP training and in
+the policy search, and the policy's parameters' hash, which must not change with ``--search-workers``.
+Writes ``OUT/fit_time.md`` (printed) and ``OUT/fit_time.json``.
 
     python baselines/fit_time.py                                  # Hr 1 4 7 x seeds 0 1, default learner
-    python baselines/fit_time.py --search-workers 1               # the same fits, searches one after the other
+    python baselines/fit_time.py --search-workers 1 --out results/fit_time_serial   # searches one after the other
     python baselines/fit_time.py --Hr 4 --seeds 0 --iterations 1 --learner-options '{"opt_maxiter": 5}'  # smoke
 """
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -67,8 +68,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="JSON object of further SelfTuningRegulator keywords (none: the default learner)")
     ap.add_argument("--out", type=Path, default=Path("results/fit_time"))
     args = ap.parse_args(argv)
-    if min(args.Hr) < 1 or args.iterations < 0 or (args.search_workers is not None and args.search_workers < 1):
-        ap.error("need Hr >= 1, iterations >= 0, search-workers >= 1")
+    if min(args.Hr) < 1 or min(args.seeds) < 0 or args.iterations < 0 or \
+            (args.search_workers is not None and args.search_workers < 1):
+        ap.error("need Hr >= 1, seeds >= 0, iterations >= 0, search-workers >= 1")
     try:
         options = json.loads(args.learner_options)
     except json.JSONDecodeError as exc:
@@ -84,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             r = records[-1]
             print(f"Hr={Hr} seed={seed}: fit {r['fit_s']:.1f} s (CPU {r['cpu_s']:.1f} s)", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    command = " ".join(["python baselines/fit_time.py", *(sys.argv[1:] if argv is None else argv)])
+    command = shlex.join(["python", "baselines/fit_time.py", *(sys.argv[1:] if argv is None else argv)])
     text = (f"# Fit time: `{command}`\n\nsearch workers: {args.search_workers or 'default'}; "
             f"learner options: {json.dumps(options)}\n\n" + table(records))
     (args.out / "fit_time.md").write_text(text + "\n")

@@ -228,7 +228,8 @@ def optimize_from_starts(starts: list[Policy], model: Any, reference: LinearRefe
         Threads; ``None`` (default): one per start, at most :func:`available_cpus`. ``1`` runs the searches
         one after the other in this thread.
     rng : numpy.random.Generator, optional
-        Parent of the searches' generators (needed with ``restarts > 0``); it is not advanced.
+        Parent of the searches' generators (needed with ``restarts > 0``); its stream is not advanced (spawning
+        only counts its children).
     progress : bool
         A progress bar per search, labelled with its start's number.
     **options

@@ -139,7 +139,8 @@ class IterationRecord:
         Average stage cost of the rollout on the true plant, scored like :func:`~gptrack_ctrl.simulate.evaluate`
         (:func:`~gptrack_ctrl.simulate.default_cost`).
     gp_seconds, policy_seconds : float
-        Time spent in GP training and policy optimisation.
+        Wall time of the GP training and of the iteration's policy searches (those from several starts run side
+        by side count once).
     fallback : bool
         The GP fit or the policy search failed and the previous policy was kept.
     """
@@ -297,6 +298,8 @@ class SelfTuningRegulator:
         Threads for the policy searches of one iteration (one from the current policy, one from the model-LQ
         start), which run side by side: ``None`` (default) one per search up to the CPUs available, ``1`` one
         after the other. The learned controller does not depend on it. In a sweep of one process per core, 1.
+        With ``opt_restarts`` each search draws its restarts from its own child of the fit's generator
+        (``Generator.spawn``), so the fit's later draws do not depend on the restarts.
     sparse_above, n_inducing : int
         Above ``sparse_above`` training pairs the dynamics model is the FITC sparse GP with ``n_inducing``
         inducing inputs drawn from the data (``None``: always the exact GP). The propagation's cost then

@@ -65,7 +65,8 @@ def test_save_load_gives_identical_actions(fitted, tmp_path):
 def test_same_seed_same_controller(problem):
     plant, ref = problem
     kwargs = dict(progress=False, initial_seconds=3.0, rollout_seconds=1.5, opt_maxiter=15, horizon=1.5)
-    a = SelfTuningRegulator(plant, ref, 2, **kwargs).fit(iterations=1, rng=np.random.default_rng(5))
+    a = SelfTuningRegulator(plant, ref, 2, search_workers=2, **kwargs).fit(iterations=1,
+                                                                          rng=np.random.default_rng(5))
     # the same again with the two policy searches of each iteration one after the other instead of side by side
     b = SelfTuningRegulator(plant, ref, 2, search_workers=1, **kwargs).fit(iterations=1,
                                                                           rng=np.random.default_rng(5))
