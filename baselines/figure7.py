@@ -319,6 +319,20 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
+def learner_options(ap: argparse.ArgumentParser, text: str, reserved: tuple[str, ...] = ("policy", "progress")
+                    ) -> dict:
+    """``--learner-options``: a JSON object of ``SelfTuningRegulator`` keywords other than ``reserved`` (those the
+    script sets itself); anything else is a usage error."""
+    try:
+        options = json.loads(text)
+    except json.JSONDecodeError as exc:
+        ap.error(f"--learner-options is not valid JSON: {exc}")
+    if not isinstance(options, dict) or set(reserved) & set(options):
+        ap.error("--learner-options must be a JSON object of SelfTuningRegulator keywords other than "
+                 + " / ".join(reserved))
+    return options
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
@@ -331,13 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("need Hr >= 1, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
     if args.policies and not args.seeds:
         ap.error("--seeds is empty but --policies asks for learned trackers")
-    try:
-        options = json.loads(args.learner_options)
-    except json.JSONDecodeError as exc:
-        ap.error(f"--learner-options is not valid JSON: {exc}")
-    if not isinstance(options, dict) or {"policy", "progress"} & set(options):
-        ap.error("--learner-options must be a JSON object of SelfTuningRegulator keywords other than "
-                 "policy / progress")
+    options = learner_options(ap, args.learner_options)
     if args.policies:  # catch a misspelt option before launching the sweep
         plant, reference, _ = paper_problem("cartpole")
         try:

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from figure7 import learner_options
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
@@ -71,13 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     if min(args.Hr) < 1 or min(args.seeds) < 0 or args.iterations < 0 or \
             (args.search_workers is not None and args.search_workers < 1):
         ap.error("need Hr >= 1, seeds >= 0, iterations >= 0, search-workers >= 1")
-    try:
-        options = json.loads(args.learner_options)
-    except json.JSONDecodeError as exc:
-        ap.error(f"--learner-options is not valid JSON: {exc}")
-    if not isinstance(options, dict) or {"policy", "progress", "search_workers"} & set(options):
-        ap.error("--learner-options must be a JSON object of SelfTuningRegulator keywords other than "
-                 "policy / progress / search_workers")
+    options = learner_options(ap, args.learner_options, ("policy", "progress", "search_workers"))
     enable_compilation_cache()
     records = []
     for Hr in args.Hr:

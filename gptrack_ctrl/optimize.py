@@ -248,7 +248,7 @@ def optimize_from_starts(starts: list[Policy], model: Any, reference: LinearRefe
     rngs = [None] * len(starts) if rng is None else check_rng("rng", rng).spawn(len(starts))
 
     def search(i: int) -> OptimizationResult | FloatingPointError:
-        label = (f"policy search {i + 1}/{len(starts)}" if len(starts) > 1 else True) if progress else False
+        label = f"policy search {i + 1}/{len(starts)}" if progress and len(starts) > 1 else progress
         try:
             return optimize_policy(starts[i], model, reference, cost, mean0, cov0, H, rng=rngs[i], progress=label,
                                    **options)

@@ -3,6 +3,7 @@ after minutes of sweep."""
 
 from __future__ import annotations
 
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -13,15 +14,19 @@ import pytest
 BASELINES = Path(__file__).resolve().parents[1] / "baselines"
 
 
-@pytest.fixture(scope="module")
-def scripts():
+def import_baseline(name: str):
+    """The script ``baselines/<name>.py`` as a module (the folder is on ``sys.path`` while it imports, so the
+    scripts' imports of one another resolve)."""
     sys.path.insert(0, str(BASELINES))
     try:
-        import ablation
-        import figure7
-        yield figure7, ablation
+        return importlib.import_module(name)
     finally:
         sys.path.remove(str(BASELINES))
+
+
+@pytest.fixture(scope="module")
+def scripts():
+    return import_baseline("figure7"), import_baseline("ablation")
 
 
 def test_ablation_builds_one_learned_task_per_variant_hr_and_seed(scripts):
@@ -38,11 +43,7 @@ def test_ablation_builds_one_learned_task_per_variant_hr_and_seed(scripts):
 
 
 def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path):
-    sys.path.insert(0, str(BASELINES))
-    try:
-        import fit_time
-    finally:
-        sys.path.remove(str(BASELINES))
+    fit_time = import_baseline("fit_time")
     options = '{"horizon": 0.6, "opt_maxiter": 4, "initial_seconds": 1.5, "initial_episodes": 2}'
     hashes = []
     for workers in ("1", "2"):
@@ -59,11 +60,7 @@ def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_sid
 
 
 def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(tmp_path):
-    sys.path.insert(0, str(BASELINES))
-    try:
-        import figure8
-    finally:
-        sys.path.remove(str(BASELINES))
+    figure8 = import_baseline("figure8")
     options = '{"horizon": 0.25, "opt_maxiter": 2, "initial_seconds": 0.5, "initial_episodes": 2}'
     assert figure8.main(["--seeds", "0", "--iterations", "1", "--n-eval", "2", "--seconds", "1",
                          "--learner-options", options, "--out", str(tmp_path)]) == 0
@@ -86,12 +83,7 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
 
 @pytest.fixture(scope="module")
 def ceiling():
-    sys.path.insert(0, str(BASELINES))
-    try:
-        import policy_ceiling
-        yield policy_ceiling
-    finally:
-        sys.path.remove(str(BASELINES))
+    return import_baseline("policy_ceiling")
 
 
 @pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "nested-saturated"])
@@ -196,11 +188,7 @@ def test_policy_ceiling_near_fall_penalty_is_the_hinge_on_the_evaluated_angles(c
 
 
 def test_output_feedback_runs_end_to_end_at_a_tiny_size_and_scores_each_pair_against_itself(tmp_path):
-    sys.path.insert(0, str(BASELINES))
-    try:
-        import output_feedback
-    finally:
-        sys.path.remove(str(BASELINES))
+    output_feedback = import_baseline("output_feedback")
     assert output_feedback.main(["--no-learned", "--n-eval", "2", "--seconds", "1.5", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "output_feedback_cartpole.json").read_text())
     pairs = [r["pair"] for r in result["rows"]]
