@@ -75,6 +75,12 @@ VARIANTS: dict[str, dict] = {
                                         "sigma_c": 0.18},
     "nested default (4.5 s), 50 search iterations": {"policy": "nested-saturated", "nested_c": 1.0,
                                                       "train_noise": 1.25, "horizon": 4.5, "opt_maxiter": 50},
+    "nested default (4.5 s), final search": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                              "horizon": 4.5, "final_search": True},
+    "nested default, horizon 6 s": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                    "horizon": 6.0},
+    "nested default (4.5 s), reference noise x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                      "train_noise": 1.5, "horizon": 4.5},
 }
 
 

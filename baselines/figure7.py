@@ -12,7 +12,7 @@ Each (Hr, policy, seed) fit and each (Hr, LQ law) tuning is one independent task
 task is appended to ``OUT/records.jsonl``; ``--resume`` skips the tasks already there. The summary is
 ``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (printed) and ``OUT/figure7.png``.
 
-    python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 4 policies x 5 seeds
+    python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 2 policies x 5 seeds
     python baselines/figure7.py --jobs 2 --resume          # continue an interrupted sweep
     python baselines/figure7.py --Hr 1 3 7 --seeds 0 1 2 --policies linear
     python baselines/figure7.py --policies                 # LQ trackers only
@@ -54,6 +54,8 @@ from gptrack_ctrl.sweep import make_executor, run_tasks
 HORIZON_SECONDS = 3.0  # the paper's receding horizon: 20 steps of 0.15 s
 LQ_NAMES = ("LQ H=20", "LQ inf")
 NMPC_NAME = "NMPC H=20"
+#: the figure's learned policies: the cart-pole learner's linear and quadratic nested saturations
+FIGURE_POLICIES = ("nested-saturated", "nested-quadratic")
 NMPC_SUBSTEPS = 3  # RK4 substeps of the NMPC prediction model (within 1e-4 of the plant's 75)
 #: environment of the local worker processes: one thread each (they are spawned, so it applies before imports)
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -296,8 +298,9 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
-    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=POLICIES,
-                    help="learned policy structures (all four: the paper's sine ones and their clipped forms); "
+    ap.add_argument("--policies", nargs="*", default=list(FIGURE_POLICIES), choices=POLICIES,
+                    help="learned policy structures (default: the learner's linear and quadratic ones, "
+                         f"{' and '.join(FIGURE_POLICIES)}; also the paper's sine ones and the clipped ones); "
                          "none: LQ only")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
     ap.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs (8)")

@@ -17,6 +17,7 @@ from .optimize import optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     LinearPolicy,
+    NestedQuadraticPolicy,
     NestedSaturatedPolicy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
@@ -31,8 +32,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CartPole", "DoubleCartPole", "DynamicsModel", "GPModel", "KalmanObserver", "LQTracker", "LearnedTracker",
-    "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "NestedSaturatedPolicy",
-    "OutputFeedback", "Plant",
+    "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "NestedQuadraticPolicy",
+    "NestedSaturatedPolicy", "OutputFeedback", "Plant",
     "QuadraticCost", "QuadraticPolicy", "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost",
     "SelfTuningRegulator", "TipCost", "Trajectory", "UnscentedObserver", "ZeroController", "cart_position_map",
     "design_lq_tracker", "design_nmpc_tracker", "evaluate", "load", "long_term_cost", "optimize_policy",

@@ -29,6 +29,7 @@ KINDS: dict[str, tuple[str, str]] = {
     "SaturatedLinearPolicy": ("gptrack_ctrl.policies", "SaturatedLinearPolicy"),
     "SaturatedQuadraticPolicy": ("gptrack_ctrl.policies", "SaturatedQuadraticPolicy"),
     "NestedSaturatedPolicy": ("gptrack_ctrl.policies", "NestedSaturatedPolicy"),
+    "NestedQuadraticPolicy": ("gptrack_ctrl.policies", "NestedQuadraticPolicy"),
     "KalmanObserver": ("gptrack_ctrl.estimate", "KalmanObserver"),
     "UnscentedObserver": ("gptrack_ctrl.estimate", "UnscentedObserver"),
     "OutputFeedback": ("gptrack_ctrl.estimate", "OutputFeedback"),

@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--Hr", type=_bounded(int, 1), default=3, help="preview samples (the double cart-pole uses 1)")
     cmp_.add_argument("--policy", choices=POLICIES, default=None,
                       help="learned policy (default: nested-saturated on the cartpole, the paper's quadratic on the "
-                           "double; saturated*: clipped at u_max like the LQ tracker, nested-saturated: with an inner "
+                           "double; saturated*: clipped at u_max like the LQ tracker, nested-*: with an inner "
                            "bound on the cart's part of the law, linear/quadratic: the paper's sine)")
     cmp_.add_argument("--seed", type=_bounded(int, 0), default=0, help="seed of the learner and the evaluation")
     cmp_.add_argument("--iterations", type=_bounded(int, 0), default=8,

@@ -7,12 +7,13 @@ Two sine-squashed policies ``u = u_max * sin(v)`` (pilco-matlab's ``conlin``/``c
   ``x_i x_j`` (``i <= j``) in row-major upper-triangle order, i.e. the order of ``numpy.triu_indices(q)``:
   ``(0,0), (0,1), ..., (0,q-1), (1,1), (1,2), ..., (q-1,q-1)``.
 
-and two clipped ones, the form of an LQ tracker with an input bound (one input):
+and four clipped ones, the form of an LQ tracker with an input bound (one input):
 
 - :class:`SaturatedLinearPolicy`: ``u = clip(K x_tr + b, -u_max, u_max)``;
 - :class:`SaturatedQuadraticPolicy`: ``u = clip(K x_tr + L z_tr + b, -u_max, u_max)``;
 - :class:`NestedSaturatedPolicy`: ``u = clip(K x_tr + clip(G x_tr[inner], -c, c) + b, -u_max, u_max)``, a
-  nested saturation that bounds what one part of the law (a cart's tracking) takes from the input.
+  nested saturation that bounds what one part of the law (a cart's tracking) takes from the input;
+- :class:`NestedQuadraticPolicy`: the same with ``L z_tr`` added outside the inner clip.
 
 The sine squashes every input below the linear law's (``|sin v| < |v|``), so the sine image of an LQ gain drops
 the pole where the clipped LQ law does not; the clipped classes hold the LQ law itself.
@@ -26,11 +27,13 @@ covariance ``cov(u)`` [m, m] and the input-output covariance ``C = cov(x_tr, u)`
   Isserlis); ``v`` is then moment-matched by a Gaussian jointly Gaussian with ``x_tr`` (as in PILCO) and the
   sine moments are taken under that Gaussian.
 - Saturated linear: ``v`` is exactly Gaussian and the clipped moments are the truncated-normal ones, so the
-  moments are exact (:func:`clip_moments`). Saturated quadratic and nested: the clip of the moment-matched
-  ``v`` (whose own moments are exact), as for the sine.
+  moments are exact (:func:`clip_moments`). Saturated quadratic and the nested ones: the clip of the
+  moment-matched ``v``, whose own moments are exact (:func:`quadratic_v_moments`; for the nested quadratic
+  policy :func:`nested_quadratic_v_moments`), as for the sine.
 
 The maths is written once as pure JAX functions (:func:`sin_moments`, :func:`linear_moments`, :func:`clip_moments`,
-:func:`quadratic_v_moments`, :func:`quadratic_moments`, :func:`pairwise_product_moments`), usable under
+:func:`quadratic_v_moments`, :func:`quadratic_moments`, :func:`pairwise_product_moments`,
+:func:`nested_quadratic_v_moments`), usable under
 ``jax.jit``/``jax.grad``/``jax.lax.scan`` with float64 inputs. The policy classes are JAX pytrees (the
 parameter arrays are the leaves, ``u_max`` is static), so a policy goes into a jitted function as it is::
 
@@ -60,6 +63,7 @@ from ._numpy_api import float64, numpy_api
 
 __all__ = [
     "LinearPolicy",
+    "NestedQuadraticPolicy",
     "NestedSaturatedPolicy",
     "POLICY_TYPES",
     "Policy",
@@ -70,6 +74,7 @@ __all__ = [
     "linear_moments",
     "load_policy",
     "n_pairs",
+    "nested_quadratic_v_moments",
     "pairwise_indices",
     "pairwise_product_moments",
     "pairwise_products",
@@ -786,12 +791,7 @@ class NestedSaturatedPolicy(_ClippedPolicy):
     def __init__(self, K: object, G: object, b: object, log_c: object, u_max: object,
                  inner: object = None) -> None:
         super().__init__(K, b, u_max)
-        self.inner = tuple(range(self.q)) if inner is None else _check_inner(inner, self.q)
-        self.G = read_only_copy(as_array("G", G, (1, len(self.inner))))
-        log_c = as_vector("log_c", log_c, 1)
-        if not np.all(np.isfinite(log_c)):
-            raise ValueError(f"log_c must be finite, got {log_c.tolist()}")
-        self.log_c = read_only_copy(log_c)
+        self.inner, self.G, self.log_c = _nested_parts(inner, G, log_c, self.q)
 
     @property
     def c(self) -> float:
@@ -843,6 +843,141 @@ class NestedSaturatedPolicy(_ClippedPolicy):
         return cls(K, policy.K[:, inner], policy.b, [np.log(c)], policy.u_max, inner=inner)
 
 
+@jax.tree_util.register_pytree_node_class
+class NestedQuadraticPolicy(_ClippedPolicy):
+    r"""Nested saturation with quadratic terms, one input:
+    ``u = clip(K x_tr + L z_tr + clip(G x_tr[inner], -c, c) + b, -u_max, u_max)``.
+
+    :class:`NestedSaturatedPolicy` with the pairwise products ``z_tr`` of :class:`QuadraticPolicy` added outside
+    the inner clip; ``L = 0`` is the nested linear law (:meth:`from_nested`).
+
+    Moments for ``x_tr ~ N(mean, cov)``: the mean and variance of ``v`` and ``cov(x_tr, v)`` are exact
+    (:func:`nested_quadratic_v_moments`); the outer clip is applied to the moment-matched Gaussian ``v``
+    (:func:`clip_moments`), as in :class:`SaturatedQuadraticPolicy`.
+
+    Parameters
+    ----------
+    K : array_like [1, q]
+        Gain outside the inner clip.
+    L : array_like [1, q(q+1)/2]
+        Weights of the pairwise products ``z_tr`` (outside the inner clip).
+    G : array_like [1, len(inner)]
+        Gain inside the inner clip, on ``x_tr[inner]``.
+    b : array_like [1]
+        Offset.
+    log_c : array_like [1]
+        Log of the inner bound ``c`` (in units of the input).
+    u_max : float or array_like [1]
+        Positive input bound (fixed, not learned).
+    inner : sequence of int, optional
+        Distinct entries of ``x_tr`` that ``G`` acts on, in increasing order (static); all of them by default.
+
+    Notes
+    -----
+    A pytree with leaves ``(K, L, G, b, log_c)`` and static ``(u_max, inner)``; flat parameter order
+    (:attr:`params`): ``[K.ravel() (q), L.ravel() (q(q+1)/2), G.ravel() (len(inner)), b (1), log_c (1)]``.
+    """
+
+    kind: ClassVar[str] = "nested-quadratic"
+    _fields: ClassVar[tuple[str, ...]] = ("K", "L", "G", "b", "log_c")
+    _static: ClassVar[tuple[str, ...]] = ("inner",)
+
+    def __init__(self, K: object, L: object, G: object, b: object, log_c: object, u_max: object,
+                 inner: object = None) -> None:
+        super().__init__(K, b, u_max)
+        self.inner, self.G, self.log_c = _nested_parts(inner, G, log_c, self.q)
+        self.L = read_only_copy(as_array("L", L, (1, n_pairs(self.q))))
+
+    c = NestedSaturatedPolicy.c
+
+    def jax_v(self, x: Array) -> Array:
+        c = jnp.exp(self.log_c)
+        w = x[..., np.asarray(self.inner)] @ jnp.asarray(self.G).T
+        return (x @ jnp.asarray(self.K).T + pairwise_products(x) @ jnp.asarray(self.L).T + jnp.clip(w, -c, c)
+                + self.b)
+
+    def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+        mean_v, var_v, cov_xv = nested_quadratic_v_moments(
+            jnp.asarray(self.K), jnp.asarray(self.L), jnp.asarray(self.G), jnp.asarray(self.b),
+            jnp.exp(self.log_c[0]), self.inner, mean, cov)
+        return self._clip(mean_v, var_v, cov_xv[:, None])
+
+    @classmethod
+    def from_nested(cls, policy: NestedSaturatedPolicy) -> NestedQuadraticPolicy:
+        """The nested quadratic policy equal to a nested linear one (``L = 0``)."""
+        if not isinstance(policy, NestedSaturatedPolicy):
+            raise TypeError(f"policy must be a NestedSaturatedPolicy, got {type(policy).__name__}")
+        return cls(policy.K, np.zeros((1, n_pairs(policy.q))), policy.G, policy.b, policy.log_c, policy.u_max,
+                   inner=policy.inner)
+
+    @classmethod
+    def from_linear(cls, policy: SaturatedLinearPolicy, inner: object,
+                    c: float | None = None) -> NestedQuadraticPolicy:
+        """Split a clipped linear policy into the nested form with ``L = 0`` (see
+        :meth:`NestedSaturatedPolicy.from_linear`)."""
+        return cls.from_nested(NestedSaturatedPolicy.from_linear(policy, inner, c))
+
+
+def nested_quadratic_v_moments(K: Array, L: Array, G: Array, b: Array, c: Array, inner: tuple[int, ...],
+                               mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+    r"""Exact mean and variance of ``v = K x + L z(x) + clip(G x[inner], -c, c) + b`` and ``cov(x, v)`` for
+    ``x ~ N(mean, cov)``.
+
+    With ``w = G x[inner]`` (Gaussian, std ``s``), ``f = clip(w, -c, c)`` and ``q = K x + L z(x) + b``
+    (moments from :func:`quadratic_v_moments`), ``var(v) = var(q) + var(f) + 2 cov(q, f)`` and
+    ``cov(x, v) = cov(x, q) + P(|w| < c) cov(x, w)`` (Stein's lemma). Writing
+    ``x = mean + cov(x, w) t / s + e`` with ``t = (w - E w) / s`` standard normal and ``e`` independent of ``t``,
+    and ``L z(x) = x^T A x`` (symmetric ``A``), Stein's lemma gives
+
+    .. math:: cov(q, f) = P(|w| < c)\, cov(w, q) + \frac{cov(x, w)^T A\, cov(x, w)}{s} (\phi(\alpha) - \phi(\beta)),
+
+    with :math:`\alpha = (-c - E w) / s`, :math:`\beta = (c - E w) / s` (the second term is
+    :math:`g^T A g\, cov(t^2, f)` with :math:`g = cov(x, w) / s` and :math:`cov(t^2, f) = s E[t 1_{|w| < c}]`).
+
+    Parameters
+    ----------
+    K : Array [1, q]
+    L : Array [1, q(q+1)/2]
+    G : Array [1, len(inner)]
+    b : Array [1]
+    c : Array []
+        Positive inner bound.
+    inner : tuple of int
+        Entries of ``x`` that ``G`` acts on (static).
+    mean : Array [q]
+    cov : Array [q, q]
+
+    Returns
+    -------
+    mean_v : Array []
+    var_v : Array []
+    cov_xv : Array [q]
+    """
+    idx = np.asarray(inner)
+    mean_q, cov_q, cov_xq = quadratic_v_moments(K, L, b, mean, cov)
+    g = G[0]
+    cov_xw = cov[:, idx] @ g  # [q]
+    mean_w, var_w = g @ mean[idx], g @ cov_xw[idx]
+    M_w, S_w, Z_w = clip_moments(mean_w, var_w, c)
+    s = jnp.sqrt(jnp.where(var_w >= 0.0, var_w, 0.0) + 1e-300)
+    A = _symmetric_from_pairs(L, mean.shape[0])[0]
+    tails = norm.pdf((-c - mean_w) / s) - norm.pdf((c - mean_w) / s)
+    cov_qf = Z_w * (g @ cov_xq[idx, 0]) + (cov_xw @ A @ cov_xw) * tails / s
+    var_v = cov_q[0, 0] + S_w + 2.0 * cov_qf
+    return mean_q[0] + M_w, jnp.where(var_v >= 0.0, var_v, 0.0), cov_xq[:, 0] + Z_w * cov_xw
+
+
+def _nested_parts(inner: object, G: object, log_c: object, q: int
+                  ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """The checked ``(inner, G [1, len(inner)], log_c [1])`` of a nested policy on ``x_tr`` [q]."""
+    inner = tuple(range(q)) if inner is None else _check_inner(inner, q)
+    G = read_only_copy(as_array("G", G, (1, len(inner))))
+    log_c = as_vector("log_c", log_c, 1)
+    if not np.all(np.isfinite(log_c)):
+        raise ValueError(f"log_c must be finite, got {log_c.tolist()}")
+    return inner, G, read_only_copy(log_c)
+
+
 def _check_inner(inner: object, q: int) -> tuple[int, ...]:
     """``inner`` as a tuple of distinct increasing indices into ``x_tr`` [q] (at least one)."""
     idx = np.asarray(inner).ravel()
@@ -856,11 +991,12 @@ _v_moments = jax.jit(lambda policy, mean, cov: quadratic_v_moments(
     jnp.asarray(policy.K), jnp.asarray(policy.L), jnp.asarray(policy.b), mean, cov))
 
 #: any policy of the package
-Policy = LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy | NestedSaturatedPolicy
+Policy = (LinearPolicy | QuadraticPolicy | SaturatedLinearPolicy | SaturatedQuadraticPolicy | NestedSaturatedPolicy
+          | NestedQuadraticPolicy)
 
 _KINDS: dict[str, type[_Policy]] = {cls.kind: cls for cls in
                                     (LinearPolicy, QuadraticPolicy, SaturatedLinearPolicy, SaturatedQuadraticPolicy,
-                                     NestedSaturatedPolicy)}
+                                     NestedSaturatedPolicy, NestedQuadraticPolicy)}
 #: the policy classes, in the order of their kinds
 POLICY_TYPES = tuple(_KINDS.values())
 

@@ -27,6 +27,7 @@ from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     POLICY_TYPES,
     LinearPolicy,
+    NestedQuadraticPolicy,
     NestedSaturatedPolicy,
     Policy,
     QuadraticPolicy,
@@ -43,7 +44,10 @@ POLICIES = tuple(cls.kind for cls in POLICY_TYPES)
 #: the quadratic kinds, built from a linear policy of their family
 _QUADRATIC = {cls.kind: cls for cls in (QuadraticPolicy, SaturatedQuadraticPolicy)}
 #: the kinds whose input is clipped at the bound (one input), built from a clipped linear policy
-_CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSaturatedPolicy.kind)
+_CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSaturatedPolicy.kind,
+            NestedQuadraticPolicy.kind)
+#: the nested kinds, split from a clipped linear policy at the learner's inner entries
+_NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolicy)}
 
 #: per plant: the paper's prediction horizon (s), the policy (on the cart-pole a nested saturation of the
 #: paper's linear policy: the sine image of even the best LQ gain drops the pole, the clipped LQ law does not,
@@ -51,12 +55,14 @@ _CLIPPED = (SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind, NestedSat
 #: the states the GP sees (a cart's dynamics do not depend on where on the track it is, so its position is left
 #: out), the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates), and
-#: settings that hold for one policy only ("per_policy": the nested cart-pole learner trains on references
-#: that move 1.25 times faster than the class's, over a 4.5 s horizon, which kept it from every fall measured)
+#: settings that hold for one policy only ("per_policy": the nested cart-pole learners, linear and quadratic,
+#: train on references that move 1.25 times faster than the class's, over a 4.5 s horizon, which made the linear
+#: one's falls after fast reference moves rarer and its cost lower at every preview length measured)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
-               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": 1.25}}},
+               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": 1.25},
+                              "nested-quadratic": {"horizon": 4.5, "train_noise": 1.25}}},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -189,21 +195,25 @@ class SelfTuningRegulator:
         The reference class to track (its filter; its own initial law is what ``train_start="rest"`` uses).
     Hr : int
         Preview samples.
-    policy : {"linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"}, optional
-        Policy structure; by default the plant's (``PAPER_SETTINGS``): the paper's quadratic policy on the
-        double cart-pole, the nested saturated one on the cart-pole (the paper's is the sine linear).
+    policy : str, optional
+        Policy structure, one of :data:`POLICIES` (``"linear"``, ``"quadratic"``, ``"saturated"``,
+        ``"saturated-quadratic"``, ``"nested-saturated"``, ``"nested-quadratic"``); by default the plant's
+        (``PAPER_SETTINGS``): the paper's quadratic policy on the double cart-pole, the nested saturated one on
+        the cart-pole (the paper's is the sine linear).
         ``"linear"``/``"quadratic"``: the paper's sine-squashed policies. ``"saturated"``:
         ``u = clip(K x_tr + b, -u_max, u_max)`` (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the
         form of the LQ tracker;
         ``"saturated-quadratic"``: the clipped quadratic policy. ``"nested-saturated"``:
         ``u = clip(K x_tr + clip(G x_tr[inner], ±c) + b, ±u_max)``
         (:class:`~gptrack_ctrl.policies.NestedSaturatedPolicy`), the inner clip on :attr:`nested_inner` (on a
-        cart: its position and velocity, and the preview), ``c`` learned from ``nested_c``. The clipped ones take
+        cart: its position and velocity, and the preview), ``c`` learned from ``nested_c``.
+        ``"nested-quadratic"``: the same with the pairwise products ``L z_tr`` outside the inner clip
+        (:class:`~gptrack_ctrl.policies.NestedQuadraticPolicy`), started from ``L = 0``. The clipped ones take
         one input.
     horizon : float, optional
         Prediction horizon in seconds (``round(horizon / dt)`` steps); by default the paper's (3 s on the
-        cart-pole, 5 s on the double cart-pole), except for the nested saturated policy on the cart-pole:
-        4.5 s, where it was better than 3 s at every preview length measured and dropped no pole.
+        cart-pole, 5 s on the double cart-pole), except for the nested policies on the cart-pole: 4.5 s, where
+        the linear one was better than with 3 s at every preview length measured.
     cost : {"tip", "quadratic-form"} or cost object, optional
         Learning cost on the augmented state. ``"tip"`` (default): the saturating cost of the exact Euclidean
         tip-to-reference distance (:class:`~gptrack_ctrl.costs.TipTrackingCost`), the quantity the
@@ -236,8 +246,8 @@ class SelfTuningRegulator:
         reference class's for values above 1). ``Sigma`` of ``train_spread`` stays the class's own, so a
         stationary-start training reference also widens over the rollout, towards ``train_noise^2 Sigma``.
         No effect on a noise-free filter (``B_f = 0``, the sinusoid). By default the plant's for the policy
-        (``PAPER_SETTINGS``): 1.25 for the nested saturated policy on the cart-pole, where it makes the falls
-        after fast reference moves rarer, and 1 (the class's filter) otherwise.
+        (``PAPER_SETTINGS``): 1.25 for the nested policies on the cart-pole, where it makes the linear one's
+        falls after fast reference moves rarer, and 1 (the class's filter) otherwise.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.
@@ -249,7 +259,7 @@ class SelfTuningRegulator:
         (predicted near 0.8 in every iteration, the pole dropped every time), and change nothing otherwise;
         none on other plants. Empty: none.
     nested_c : float, optional
-        Inner bound ``c`` that the ``"nested-saturated"`` policy starts from (every start: the random one and the
+        Inner bound ``c`` that the nested policies start from (every start: the random one and the
         model-LQ ones); ``u_max / 10`` by default. It is then learned. From ``u_max / 2`` the inner clip is
         rarely active under the start belief, its gradient is near 0, and at long previews the search ends
         where the clipped linear policy does; from ``u_max / 10`` and ``u_max / 20`` the fits measured cost the
@@ -487,14 +497,15 @@ class SelfTuningRegulator:
 
     @property
     def nested_inner(self) -> np.ndarray:
-        """Entries of ``x_tr`` inside the inner clip of the ``"nested-saturated"`` policy (:func:`nested_inner`)."""
+        """Entries of ``x_tr`` inside the inner clip of the nested policies (:func:`nested_inner`)."""
         return nested_inner(self.plant, self.q)
 
     def _as_kind(self, linear: LinearPolicy | SaturatedLinearPolicy) -> Policy:
         """A linear policy of the learner's family as the learner's kind (the quadratic ones with ``L = 0``, the
-        nested one split at :attr:`nested_inner` with the inner bound at ``nested_c``)."""
-        if self.policy_kind == NestedSaturatedPolicy.kind:
-            return NestedSaturatedPolicy.from_linear(linear, self.nested_inner, self.nested_c)
+        nested ones split at :attr:`nested_inner` with the inner bound at ``nested_c``)."""
+        nested = _NESTED.get(self.policy_kind)
+        if nested is not None:
+            return nested.from_linear(linear, self.nested_inner, self.nested_c)
         quadratic = _QUADRATIC.get(self.policy_kind)
         return linear if quadratic is None else quadratic.from_linear(linear)
 

@@ -42,6 +42,25 @@ def test_ablation_builds_one_learned_task_per_variant_hr_and_seed(scripts):
         ("saturated", '{"horizon": 6.0}')}  # the variant's policy is the task's, not a learner option
 
 
+@pytest.mark.filterwarnings("ignore:the receding-horizon law")  # the tiny model-LQ horizon
+def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_policies(scripts, tmp_path, capsys):
+    figure7, _ = scripts
+    options = '{"horizon": 0.6, "opt_maxiter": 3, "initial_seconds": 1.5, "initial_episodes": 2}'
+    argv = ["--Hr", "2", "--seeds", "1", "--iterations", "1", "--n-eval", "2", "--seconds", "3", "--jobs", "1",
+            "--learner-options", options, "--out", str(tmp_path)]
+    assert figure7.main(argv) == 0
+    records = json.loads((tmp_path / "figure7.json").read_text())["records"]
+    assert sorted((r["kind"], r["controller"]) for r in records) == [
+        ("learned", "nested-quadratic"), ("learned", "nested-saturated"), ("lq", "LQ H=20"), ("lq", "LQ inf")]
+    assert all(len(r["costs"]) == len(r["stationary_costs"]) == 2 for r in records)
+    md = (tmp_path / "figure7.md").read_text()
+    assert "nested-saturated median /LQ H=20" in md and "nested-quadratic falls" in md
+    assert (tmp_path / "figure7.png").stat().st_size > 0
+    assert figure7.main(argv + ["--resume"]) == 0                   # every task is there: nothing runs again
+    assert "(4 already in" in capsys.readouterr().out
+    assert (tmp_path / "records.jsonl").read_text().count("\n") == 4
+
+
 def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path):
     fit_time = import_baseline("fit_time")
     options = '{"horizon": 0.6, "opt_maxiter": 4, "initial_seconds": 1.5, "initial_episodes": 2}'

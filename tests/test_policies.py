@@ -8,11 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.stats
 from jax.flatten_util import ravel_pytree
 from jax.test_util import check_grads
 
 from gptrack_ctrl.policies import (
     LinearPolicy,
+    NestedQuadraticPolicy,
     NestedSaturatedPolicy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
@@ -422,6 +424,80 @@ def test_nested_policy_from_linear_splits_the_law() -> None:
     with pytest.raises(ValueError, match="one input"):
         NestedSaturatedPolicy(np.ones((2, 3)), np.ones((1, 3)), [0.0, 0.0], [0.0], 1.0)
 
+
+def test_nested_quadratic_policy_moments_match_monte_carlo() -> None:
+    """Outer bound out of reach: u = K x + L z + clip(G x, ±c) + b, whose mean, variance and cov(x, u) are exact;
+    the inner clip is active on part of the belief and the quadratic part is large enough that its covariance with
+    the clip (the term beyond a Gaussian approximation of the pair) is many standard errors of the variance."""
+    rng = np.random.default_rng(39)
+    q, inner = 5, [0, 1, 4]
+    K, G, L = rng.standard_normal((1, q)), 2.0 * rng.standard_normal((1, 3)), 0.5 * rng.standard_normal((1, 15))
+    mean, cov = random_gaussian(rng, q, 0.5, 1.0)
+    c = float(np.sqrt(G[0] @ cov[np.ix_(inner, inner)] @ G[0]))
+    policy = NestedQuadraticPolicy(K, L, G, [0.2], [np.log(c)], 1e4, inner=inner)
+    x = rng.multivariate_normal(mean, cov, N_MC)
+    assert 0.2 < float(np.mean(np.abs(x[:, inner] @ G[0]) > c)) < 0.8
+    M, S, C = policy.moments(mean, cov)
+    stats = mc_stats(x, policy(x))
+    assert_mc(stats, M, S, C)
+    # cov(L z, clip(w)) is not P(|w| < c) cov(L z, w), as it would be if (L z, w) were jointly Gaussian
+    A = np.zeros((q, q))
+    rows, cols = pairwise_indices(q)
+    np.add.at(A, (rows, cols), 0.5 * L[0])
+    np.add.at(A, (cols, rows), 0.5 * L[0])  # x^T A x = L z
+    cov_xw = cov[:, inner] @ G[0]
+    s, mean_w = float(np.sqrt(G[0] @ cov_xw[inner])), float(G[0] @ mean[inner])
+    tails = scipy.stats.norm.pdf((-c - mean_w) / s) - scipy.stats.norm.pdf((c - mean_w) / s)
+    beyond = 2.0 * (cov_xw @ A @ cov_xw) * tails / s
+    assert abs(beyond) > 10.0 * stats["S_se"][0, 0]
+
+
+def test_nested_quadratic_policy_with_no_quadratic_part_is_the_nested_policy() -> None:
+    rng = np.random.default_rng(28)
+    linear = SaturatedLinearPolicy(rng.standard_normal((1, 5)), [0.1], 2.0)
+    nested = NestedSaturatedPolicy.from_linear(linear, [0, 1, 4], c=0.7)
+    quadratic = NestedQuadraticPolicy.from_nested(nested)
+    assert quadratic.kind == "nested-quadratic" and quadratic.inner == (0, 1, 4)
+    assert quadratic.c == pytest.approx(0.7) and quadratic.n_params == nested.n_params + 15
+    np.testing.assert_array_equal(quadratic.L, np.zeros((1, 15)))
+    np.testing.assert_array_equal(NestedQuadraticPolicy.from_linear(linear, [0, 1, 4], c=0.7).params,
+                                  quadratic.params)
+    np.testing.assert_array_equal(quadratic.with_params(quadratic.params).inner, quadratic.inner)
+    x = rng.standard_normal((200, 5))
+    np.testing.assert_allclose(quadratic(x), nested(x), rtol=1e-14)
+    mean, cov = random_gaussian(rng, 5, 0.5, 0.5)
+    for a, b in zip(quadratic.moments(mean, cov), nested.moments(mean, cov), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    with pytest.raises(TypeError, match="NestedSaturatedPolicy"):
+        NestedQuadraticPolicy.from_nested(linear)
+    with pytest.raises(ValueError, match=r"L must have shape \[1, 15\]"):
+        NestedQuadraticPolicy(linear.K, np.zeros((1, 14)), nested.G, [0.0], [0.0], 2.0, inner=[0, 1, 4])
+    with pytest.raises(ValueError, match="NestedQuadraticPolicy takes one input"):
+        NestedQuadraticPolicy(np.ones((2, 5)), np.zeros((2, 15)), nested.G, [0.0, 0.0], [0.0], 2.0)
+    with pytest.raises(ValueError, match="inner"):
+        NestedQuadraticPolicy(linear.K, np.zeros((1, 15)), nested.G, [0.0], [0.0], 2.0, inner=[0, 5, 1])
+
+
+def test_nested_quadratic_moments_of_a_point_belief_are_the_policy_itself() -> None:
+    """``cov = 0`` (and a singular ``cov``): finite moments and gradients; at a point ``E[u] = u(mean)``."""
+    rng = np.random.default_rng(29)
+    policy = make_policies(rng)[5]
+    mean = 0.3 * rng.standard_normal(4)
+    M, S, C = policy.moments(mean, np.zeros((4, 4)))
+    np.testing.assert_allclose(M, policy(mean), rtol=1e-12)
+    np.testing.assert_allclose(S, 0.0, atol=1e-14)
+    np.testing.assert_allclose(C, 0.0, atol=1e-14)
+    a = rng.standard_normal(4)
+    singular = 0.2 * np.outer(a, a)  # rank one
+    with jax.enable_x64(True):
+        grad = jax.grad(lambda p, m, s: jnp.sum(p.jax_moments(m, s)[1]))(policy, jnp.asarray(mean),
+                                                                          jnp.asarray(singular))
+        assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(grad))
+    x = rng.multivariate_normal(mean, singular, N_MC, method="eigh")
+    inner_u_max = NestedQuadraticPolicy(policy.K, policy.L, policy.G, policy.b, policy.log_c, 1e4, inner=policy.inner)
+    assert_mc(mc_stats(x, inner_u_max(x)), *inner_u_max.moments(mean, singular))
+
+
 def test_clip_moments_gradient_at_zero_variance_is_the_clips() -> None:
     with jax.enable_x64(True):
         for mu, inside in ((0.3, 1.0), (1.7, 0.0)):
@@ -488,7 +564,9 @@ def make_policies(rng: np.random.Generator) -> list:
             SaturatedLinearPolicy(rng.standard_normal((1, 4)), [0.3], 1.5),
             SaturatedQuadraticPolicy(rng.standard_normal((1, 4)), 0.3 * rng.standard_normal((1, 10)), [0.3], 1.5),
             NestedSaturatedPolicy(rng.standard_normal((1, 4)), 2.0 * rng.standard_normal((1, 3)), [0.3], [np.log(0.8)],
-                                  1.5, inner=[0, 1, 3])]
+                                  1.5, inner=[0, 1, 3]),
+            NestedQuadraticPolicy(rng.standard_normal((1, 4)), 0.3 * rng.standard_normal((1, 10)),
+                                  2.0 * rng.standard_normal((1, 3)), [0.3], [np.log(0.8)], 1.5, inner=[0, 1, 3])]
 
 
 def test_params_round_trip_and_order() -> None:
@@ -497,7 +575,11 @@ def test_params_round_trip_and_order() -> None:
     assert lin.n_params == 2 * 4 + 2 and quad.n_params == 2 * 4 + 2 * 10 + 2
     np.testing.assert_array_equal(lin.params, np.concatenate([lin.K.ravel(), lin.b]))
     np.testing.assert_array_equal(quad.params, np.concatenate([quad.K.ravel(), quad.L.ravel(), quad.b]))
-    for policy in (lin, quad):
+    nested_quad = make_policies(rng)[5]
+    np.testing.assert_array_equal(nested_quad.params, np.concatenate([nested_quad.K.ravel(), nested_quad.L.ravel(),
+                                                                      nested_quad.G.ravel(), nested_quad.b,
+                                                                      nested_quad.log_c]))
+    for policy in (lin, quad, nested_quad):
         theta = rng.standard_normal(policy.n_params)
         new = policy.with_params(theta)
         assert type(new) is type(policy)
@@ -520,8 +602,8 @@ def test_params_are_read_only_copies() -> None:
         policy.K[0, 0] = 2.0
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
-                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
+@pytest.mark.parametrize("kind", range(6), ids=["linear", "quadratic", "saturated", "saturated-quadratic",
+                                                "nested-saturated", "nested-quadratic"])
 def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int) -> None:
     rng = np.random.default_rng(12)
     policy = make_policies(rng)[kind]
@@ -540,8 +622,8 @@ def test_policy_is_a_pytree_and_its_pure_methods_match_the_numpy_ones(kind: int)
     assert isinstance(policy(x), np.ndarray) and policy(x).dtype == np.float64
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
-                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
+@pytest.mark.parametrize("kind", range(6), ids=["linear", "quadratic", "saturated", "saturated-quadratic",
+                                                "nested-saturated", "nested-quadratic"])
 def test_jax_moments_inside_scan(kind: int) -> None:
     rng = np.random.default_rng(13)
     policy = make_policies(rng)[kind]
@@ -560,8 +642,8 @@ def test_jax_moments_inside_scan(kind: int) -> None:
         np.testing.assert_allclose(Cs[i], C, rtol=1e-12)
 
 
-@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4],
-                         ids=["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
+@pytest.mark.parametrize("kind", range(6), ids=["linear", "quadratic", "saturated", "saturated-quadratic",
+                                                "nested-saturated", "nested-quadratic"])
 def test_gradients_match_finite_differences(kind: int) -> None:
     """Reverse-mode gradients in the policy's leaves, the mean and the covariance against central differences."""
     rng = np.random.default_rng(14)
@@ -620,6 +702,7 @@ def test_save_load_and_dict_round_trip(tmp_path) -> None:
             assert type(loaded) is type(policy)
             np.testing.assert_array_equal(loaded.params, policy.params)
             np.testing.assert_array_equal(loaded.u_max, policy.u_max)
+            assert getattr(loaded, "inner", None) == getattr(policy, "inner", None)
     with pytest.raises(ValueError, match="not a QuadraticPolicy"):
         QuadraticPolicy.load(tmp_path / "policy_linear.npz")
     import gptrack_ctrl

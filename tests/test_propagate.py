@@ -11,6 +11,7 @@ from gptrack_ctrl.dynamics import DynamicsModel
 from gptrack_ctrl.gp import GPModel, pair_weights
 from gptrack_ctrl.policies import (
     LinearPolicy,
+    NestedQuadraticPolicy,
     NestedSaturatedPolicy,
     QuadraticPolicy,
     SaturatedLinearPolicy,
@@ -56,6 +57,10 @@ def make_policy(kind, rng):
         return SaturatedQuadraticPolicy(2.0 * lin.K, 0.4 * rng.standard_normal((1, 10)), [0.2], 0.5)
     if kind == "nested-saturated":
         return NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5), [0, 2, 3], c=0.2)
+    if kind == "nested-quadratic":
+        nested = NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5), [0, 2, 3], c=0.2)
+        return NestedQuadraticPolicy(nested.K, 0.4 * rng.standard_normal((1, 10)), nested.G, nested.b, nested.log_c,
+                                     nested.u_max, inner=nested.inner)
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
 
 
@@ -88,7 +93,8 @@ def sample_step(gp, ref, policy, mean, cov, n_samples, rng, state_inputs=None, o
     return np.column_stack([x + delta, xr_next])
 
 
-@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated"])
+@pytest.mark.parametrize("kind", ["linear", "quadratic", "saturated", "saturated-quadratic", "nested-saturated",
+                                  "nested-quadratic"])
 def test_one_step_against_monte_carlo(problem, kind):
     gp, ref, mean, cov = problem
     rng = np.random.default_rng(1)

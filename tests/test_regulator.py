@@ -6,7 +6,7 @@ import pytest
 
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
 from gptrack_ctrl.plants import CartPole, Plant
-from gptrack_ctrl.policies import NestedSaturatedPolicy, SaturatedLinearPolicy
+from gptrack_ctrl.policies import NestedQuadraticPolicy, NestedSaturatedPolicy, SaturatedLinearPolicy
 from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.reference import LinearReference, cart_position_map
 from gptrack_ctrl.regulator import LearnedTracker, SelfTuningRegulator, load
@@ -258,6 +258,17 @@ def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_track
     np.testing.assert_allclose(start.G[0], -model_lq.K[0, [0, 1, 4]])
     np.testing.assert_allclose(start.K[0, [2, 3]], -model_lq.K[0, [2, 3]])
     np.testing.assert_array_equal(start.K[0, [0, 1, 4]], 0.0)
+    nested_quadratic = SelfTuningRegulator(plant, ref, 1, policy="nested-quadratic", model_lq_R=[1e-2], progress=False)
+    assert (nested_quadratic.H, nested_quadratic.train_noise) == (nested.H, 1.25)   # the nested linear one's
+    nested_quadratic.model = fitted.model
+    (quadratic_start,) = nested_quadratic.model_lq_policies()
+    assert isinstance(quadratic_start, NestedQuadraticPolicy) and quadratic_start.inner == start.inner
+    np.testing.assert_array_equal(quadratic_start.L, 0.0)
+    for name in ("K", "G", "b", "log_c"):
+        np.testing.assert_array_equal(getattr(quadratic_start, name), getattr(start, name))
+    loaded = LearnedTracker.load(LearnedTracker(quadratic_start, n=plant.n, p=1, Hr=1, dt=plant.dt).save(
+        tmp_path / "nested-quadratic"))
+    assert isinstance(loaded.policy, NestedQuadraticPolicy) and loaded.policy.inner == (0, 1, 4)
     lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
                            u_max=plant.u_max)
     table = evaluate({"learned": fitted.controller, "LQ": lq}, plant, ref, 5, 200, np.random.default_rng(7))
