@@ -61,6 +61,7 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
     assert (tmp_path / "records.jsonl").read_text().count("\n") == 4
 
 
+@pytest.mark.filterwarnings("ignore:the receding-horizon law")  # the tiny model-LQ horizon
 def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path):
     fit_time = import_baseline("fit_time")
     options = '{"horizon": 0.6, "opt_maxiter": 4, "initial_seconds": 1.5, "initial_episodes": 2}'
