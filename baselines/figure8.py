@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from figure7 import learner_options
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
@@ -214,13 +215,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    ap = _parser()
+    args = ap.parse_args(argv)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.replot:
         records = json.loads((out / "figure8.json").read_text())["records"]
     else:
-        options = json.loads(args.learner_options)
+        options = learner_options(ap, args.learner_options)
+        plant, reference, Hr = paper_problem("double")
+        for policy in args.policies:  # catch a misspelt option before the LQ tuning and the fits
+            try:
+                SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
+            except (TypeError, ValueError) as exc:
+                ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
+        out.mkdir(parents=True, exist_ok=True)
         common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std}
         print("tuning the LQ baseline ...", flush=True)
         records = [baseline_task(**common, nmpc=args.nmpc, nmpc_tail=args.nmpc_tail)]

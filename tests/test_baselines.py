@@ -79,6 +79,16 @@ def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_sid
     assert hashes[0] == hashes[1] and hashes[0][0] != hashes[0][1]
 
 
+def test_figure8_rejects_bad_learner_options_before_any_work(tmp_path, capsys):
+    figure8 = import_baseline("figure8")
+    for text, message in (('{"horizn": 1.0}', "rejected by SelfTuningRegulator"), ("[1]", "JSON object"),
+                          ("{bad", "not valid JSON"), ('{"policy": "linear"}', "other than")):
+        with pytest.raises(SystemExit) as exit_info:
+            figure8.main(["--learner-options", text, "--out", str(tmp_path / "out")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()                      # nothing tuned, nothing written
+
+
 def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(tmp_path):
     figure8 = import_baseline("figure8")
     options = '{"horizon": 0.25, "opt_maxiter": 2, "initial_seconds": 0.5, "initial_episodes": 2}'
