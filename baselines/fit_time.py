@@ -74,19 +74,24 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("need Hr >= 1, seeds >= 0, iterations >= 0, search-workers >= 1")
     options = learner_options(ap, args.learner_options, ("policy", "progress", "search_workers"))
     enable_compilation_cache()
-    records = []
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = shlex.join(["python", "baselines/fit_time.py", *(sys.argv[1:] if argv is None else argv)])
+    records: list[dict] = []
+
+    def write() -> str:  # after every fit, so that an interrupted run keeps the fits it finished
+        text = (f"# Fit time: `{command}`\n\nsearch workers: {args.search_workers or 'default'}; "
+                f"learner options: {json.dumps(options)}\n\n" + table(records))
+        (args.out / "fit_time.md").write_text(text + "\n")
+        (args.out / "fit_time.json").write_text(json.dumps({"args": {**vars(args), "out": str(args.out)},
+                                                            "records": records}, indent=1))
+        return text
+
     for Hr in args.Hr:
         for seed in args.seeds:
             records.append(fit_once(Hr, seed, args.iterations, args.search_workers, args.policy, options))
             r = records[-1]
             print(f"Hr={Hr} seed={seed}: fit {r['fit_s']:.1f} s (CPU {r['cpu_s']:.1f} s)", flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
-    command = shlex.join(["python", "baselines/fit_time.py", *(sys.argv[1:] if argv is None else argv)])
-    text = (f"# Fit time: `{command}`\n\nsearch workers: {args.search_workers or 'default'}; "
-            f"learner options: {json.dumps(options)}\n\n" + table(records))
-    (args.out / "fit_time.md").write_text(text + "\n")
-    (args.out / "fit_time.json").write_text(json.dumps({"args": {**vars(args), "out": str(args.out)},
-                                                        "records": records}, indent=1))
+            text = write()
     print(text)
     return 0
 

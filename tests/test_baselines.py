@@ -62,7 +62,7 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
 
 
 @pytest.mark.filterwarnings("ignore:the receding-horizon law")  # the tiny model-LQ horizon
-def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path):
+def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path, monkeypatch):
     fit_time = import_baseline("fit_time")
     options = '{"horizon": 0.6, "opt_maxiter": 4, "initial_seconds": 1.5, "initial_episodes": 2}'
     hashes = []
@@ -77,6 +77,17 @@ def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_sid
         assert "median fit" in (out / "fit_time.md").read_text()
         hashes.append([r["params_sha1"] for r in records])
     assert hashes[0] == hashes[1] and hashes[0][0] != hashes[0][1]
+
+    def second_fit_interrupted(Hr, seed, *args):
+        if seed == 3:
+            raise KeyboardInterrupt
+        return {**records[0], "Hr": Hr, "seed": seed}
+
+    monkeypatch.setattr(fit_time, "fit_once", second_fit_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fit_time.main(["--Hr", "2", "--seeds", "0", "3", "--out", str(tmp_path / "cut")])
+    kept = json.loads((tmp_path / "cut" / "fit_time.json").read_text())["records"]
+    assert [(r["Hr"], r["seed"]) for r in kept] == [(2, 0)]      # the finished fit is on disk
 
 
 def test_figure8_rejects_bad_learner_options_before_any_work(tmp_path, capsys):
