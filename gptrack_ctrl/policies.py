@@ -748,8 +748,39 @@ class SaturatedQuadraticPolicy(_ClippedPolicy):
         return cls(policy.K, np.zeros((1, n_pairs(policy.q))), policy.b, policy.u_max)
 
 
+class _NestedClippedPolicy(_ClippedPolicy):
+    """Shared part of the nested policies: the inner clip ``clip(G x_tr[inner], -c, c)``, ``c = exp(log_c)``, with
+    ``G`` [1, len(inner)] on the entries ``inner`` of ``x_tr`` (static)."""
+
+    def __init__(self, K: object, b: object, u_max: object, inner: object, G: object, log_c: object) -> None:
+        super().__init__(K, b, u_max)
+        self.inner = tuple(range(self.q)) if inner is None else _check_inner(inner, self.q)
+        self.G = read_only_copy(as_array("G", G, (1, len(self.inner))))
+        log_c = as_vector("log_c", log_c, 1)
+        if not np.all(np.isfinite(log_c)):
+            raise ValueError(f"log_c must be finite, got {log_c.tolist()}")
+        self.log_c = read_only_copy(log_c)
+
+    @property
+    def c(self) -> float:
+        """The inner bound ``exp(log_c)``."""
+        return float(np.exp(np.asarray(self.log_c)[0]))
+
+    def _inner_clip(self, x: Array) -> Array:
+        """Pure ``clip(G x[..., inner], -c, c)`` for ``x`` [..., q] -> [..., 1]."""
+        c = jnp.exp(self.log_c)
+        return jnp.clip(x[..., np.asarray(self.inner)] @ jnp.asarray(self.G).T, -c, c)
+
+
+def _inner_gaussian(g: Array, inner: tuple[int, ...], mean: Array, cov: Array) -> tuple[Array, Array, Array]:
+    """``(E[w], var(w), cov(x, w) [q])`` of ``w = g x[inner]`` for ``x ~ N(mean, cov)``."""
+    idx = np.asarray(inner)
+    cov_xw = cov[:, idx] @ g
+    return g @ mean[idx], g @ cov_xw[idx], cov_xw
+
+
 @jax.tree_util.register_pytree_node_class
-class NestedSaturatedPolicy(_ClippedPolicy):
+class NestedSaturatedPolicy(_NestedClippedPolicy):
     r"""Nested saturation, one input: ``u = clip(K x_tr + clip(G x_tr, -c, c) + b, -u_max, u_max)``.
 
     ``G`` acts on the entries ``inner`` of ``x_tr`` only (``G x_tr`` stands for ``G x_tr[inner]``). The inner clip
@@ -790,23 +821,15 @@ class NestedSaturatedPolicy(_ClippedPolicy):
 
     def __init__(self, K: object, G: object, b: object, log_c: object, u_max: object,
                  inner: object = None) -> None:
-        super().__init__(K, b, u_max)
-        self.inner, self.G, self.log_c = _nested_parts(inner, G, log_c, self.q)
-
-    @property
-    def c(self) -> float:
-        """The inner bound ``exp(log_c)``."""
-        return float(np.exp(np.asarray(self.log_c)[0]))
+        super().__init__(K, b, u_max, inner, G, log_c)
 
     def jax_v(self, x: Array) -> Array:
-        c = jnp.exp(self.log_c)
-        w = x[..., np.asarray(self.inner)] @ jnp.asarray(self.G).T
-        return x @ jnp.asarray(self.K).T + jnp.clip(w, -c, c) + self.b
+        return x @ jnp.asarray(self.K).T + self._inner_clip(x) + self.b
 
     def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
-        K, G, inner = jnp.asarray(self.K)[0], jnp.asarray(self.G)[0], np.asarray(self.inner)
-        cov_xw = cov[:, inner] @ G  # [q]
-        M_w, S_w, Z_w = clip_moments(G @ mean[inner], G @ cov_xw[inner], jnp.exp(self.log_c[0]))
+        K = jnp.asarray(self.K)[0]
+        mean_w, var_w, cov_xw = _inner_gaussian(jnp.asarray(self.G)[0], self.inner, mean, cov)
+        M_w, S_w, Z_w = clip_moments(mean_w, var_w, jnp.exp(self.log_c[0]))
         cov_xk = cov @ K
         cov_xv = cov_xk + Z_w * cov_xw
         var_v = K @ cov_xk + S_w + 2.0 * Z_w * (K @ cov_xw)
@@ -844,7 +867,7 @@ class NestedSaturatedPolicy(_ClippedPolicy):
 
 
 @jax.tree_util.register_pytree_node_class
-class NestedQuadraticPolicy(_ClippedPolicy):
+class NestedQuadraticPolicy(_NestedClippedPolicy):
     r"""Nested saturation with quadratic terms, one input:
     ``u = clip(K x_tr + L z_tr + clip(G x_tr[inner], -c, c) + b, -u_max, u_max)``.
 
@@ -884,17 +907,11 @@ class NestedQuadraticPolicy(_ClippedPolicy):
 
     def __init__(self, K: object, L: object, G: object, b: object, log_c: object, u_max: object,
                  inner: object = None) -> None:
-        super().__init__(K, b, u_max)
-        self.inner, self.G, self.log_c = _nested_parts(inner, G, log_c, self.q)
+        super().__init__(K, b, u_max, inner, G, log_c)
         self.L = read_only_copy(as_array("L", L, (1, n_pairs(self.q))))
 
-    c = NestedSaturatedPolicy.c
-
     def jax_v(self, x: Array) -> Array:
-        c = jnp.exp(self.log_c)
-        w = x[..., np.asarray(self.inner)] @ jnp.asarray(self.G).T
-        return (x @ jnp.asarray(self.K).T + pairwise_products(x) @ jnp.asarray(self.L).T + jnp.clip(w, -c, c)
-                + self.b)
+        return x @ jnp.asarray(self.K).T + pairwise_products(x) @ jnp.asarray(self.L).T + self._inner_clip(x) + self.b
 
     def jax_moments(self, mean: Array, cov: Array) -> tuple[Array, Array, Array]:
         mean_v, var_v, cov_xv = nested_quadratic_v_moments(
@@ -956,8 +973,7 @@ def nested_quadratic_v_moments(K: Array, L: Array, G: Array, b: Array, c: Array,
     idx = np.asarray(inner)
     mean_q, cov_q, cov_xq = quadratic_v_moments(K, L, b, mean, cov)
     g = G[0]
-    cov_xw = cov[:, idx] @ g  # [q]
-    mean_w, var_w = g @ mean[idx], g @ cov_xw[idx]
+    mean_w, var_w, cov_xw = _inner_gaussian(g, inner, mean, cov)
     M_w, S_w, Z_w = clip_moments(mean_w, var_w, c)
     s = jnp.sqrt(jnp.where(var_w >= 0.0, var_w, 0.0) + 1e-300)
     A = _symmetric_from_pairs(L, mean.shape[0])[0]
@@ -965,17 +981,6 @@ def nested_quadratic_v_moments(K: Array, L: Array, G: Array, b: Array, c: Array,
     cov_qf = Z_w * (g @ cov_xq[idx, 0]) + (cov_xw @ A @ cov_xw) * tails / s
     var_v = cov_q[0, 0] + S_w + 2.0 * cov_qf
     return mean_q[0] + M_w, jnp.where(var_v >= 0.0, var_v, 0.0), cov_xq[:, 0] + Z_w * cov_xw
-
-
-def _nested_parts(inner: object, G: object, log_c: object, q: int
-                  ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
-    """The checked ``(inner, G [1, len(inner)], log_c [1])`` of a nested policy on ``x_tr`` [q]."""
-    inner = tuple(range(q)) if inner is None else _check_inner(inner, q)
-    G = read_only_copy(as_array("G", G, (1, len(inner))))
-    log_c = as_vector("log_c", log_c, 1)
-    if not np.all(np.isfinite(log_c)):
-        raise ValueError(f"log_c must be finite, got {log_c.tolist()}")
-    return inner, G, read_only_copy(log_c)
 
 
 def _check_inner(inner: object, q: int) -> tuple[int, ...]:
