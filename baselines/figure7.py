@@ -336,6 +336,18 @@ def learner_options(ap: argparse.ArgumentParser, text: str, reserved: tuple[str,
     return options
 
 
+def check_learner(ap: argparse.ArgumentParser, problem: str, policies: list, options: dict,
+                  Hr: int | None = None) -> None:
+    """Build the learner of ``paper_problem(problem)`` once per policy (at ``Hr``, or the problem's own), so that a
+    misspelt or rejected ``--learner-options`` entry is a usage error before any work starts."""
+    plant, reference, forced_Hr = paper_problem(problem)
+    for policy in policies:
+        try:
+            SelfTuningRegulator(plant, reference, forced_Hr or Hr, policy=policy, progress=False, **options)
+        except (TypeError, ValueError) as exc:
+            ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
@@ -349,12 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.policies and not args.seeds:
         ap.error("--seeds is empty but --policies asks for learned trackers")
     options = learner_options(ap, args.learner_options)
-    if args.policies:  # catch a misspelt option before launching the sweep
-        plant, reference, _ = paper_problem("cartpole")
-        try:
-            SelfTuningRegulator(plant, reference, min(args.Hr), policy=args.policies[0], progress=False, **options)
-        except (TypeError, ValueError) as exc:
-            ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
+    check_learner(ap, "cartpole", args.policies, options, min(args.Hr))
 
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "records.jsonl"

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from figure7 import learner_options
+from figure7 import check_learner, learner_options
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
@@ -222,12 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         records = json.loads((out / "figure8.json").read_text())["records"]
     else:
         options = learner_options(ap, args.learner_options)
-        plant, reference, Hr = paper_problem("double")
-        for policy in args.policies:  # catch a misspelt option before the LQ tuning and the fits
-            try:
-                SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
-            except (TypeError, ValueError) as exc:
-                ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
+        check_learner(ap, "double", args.policies, options)
         out.mkdir(parents=True, exist_ok=True)
         common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std}
         print("tuning the LQ baseline ...", flush=True)
