@@ -61,8 +61,7 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
-               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": 1.25},
-                              "nested-quadratic": {"horizon": 4.5, "train_noise": 1.25}}},
+               "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": 1.25})},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
