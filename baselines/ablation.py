@@ -81,6 +81,10 @@ VARIANTS: dict[str, dict] = {
                                     "horizon": 6.0},
     "nested default (4.5 s), reference noise x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
                                                       "train_noise": 1.5, "horizon": 4.5},
+    "nested default (4.5 s), spread 0.7": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                            "horizon": 4.5, "train_spread": 0.7},
+    "nested default (4.5 s), spread 0.85": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
+                                             "horizon": 4.5, "train_spread": 0.85},
 }
 
 
