@@ -622,14 +622,15 @@ class LQSweep:
         return float(self.mean[self.best])
 
     def to_markdown(self) -> str:
-        """The sweep as a Markdown table (the best row in bold)."""
+        """The sweep as a Markdown table (the best row in bold), with the falls out of the references."""
         law = "infinite horizon" if self.horizon is None else f"receding horizon H = {self.horizon}"
-        rows = [f"LQ sweep, Hr = {self.Hr}, {law}", "", "| R | average stage cost | std. error |",
-                "|---|---|---|"]
+        n, falls = self.table.costs.shape[1], self.table.falls
+        rows = [f"LQ sweep, Hr = {self.Hr}, {law}", "", "| R | average stage cost | std. error | falls |",
+                "|---|---|---|---|"]
         for i, (r, mu, se) in enumerate(zip(self.R, self.mean, self.stderr)):
             b = "**" if i == self.best else ""
-            rows.append(f"| {b}{r:.3g}{b} | {b}{mu:.4f}{b} | {se:.4f} |")
-        rows.append(f"| zero input | {self.zero_cost:.4f} | {self.zero_stderr:.4f} |")
+            rows.append(f"| {b}{r:.3g}{b} | {b}{mu:.4f}{b} | {se:.4f} | {falls[i]}/{n} |")
+        rows.append(f"| zero input | {self.zero_cost:.4f} | {self.zero_stderr:.4f} | {falls[-1]}/{n} |")
         return "\n".join(rows)
 
     def __str__(self) -> str:

@@ -488,7 +488,8 @@ def test_tune_picks_the_lowest_cost_and_is_reproducible(cartpole, first_order):
     assert sweep.best_R == 1e-2  # R = 1e-4 drops the pole, R = 1 barely moves
     assert sweep.table.costs.shape == (4, 3) and sweep.table.names[-1] == "zero"
     md = sweep.to_markdown()
-    assert "| R | average stage cost | std. error |" in md and "**0.01**" in md
+    assert "| R | average stage cost | std. error | falls |" in md and "**0.01**" in md
+    assert sweep.falls[0] > 0 and f"| 0.0001 | {sweep.mean[0]:.4f} | {sweep.stderr[0]:.4f} | {sweep.falls[0]}/3 |" in md
     _, again = tune_lq_tracker(cartpole, first_order, 2, grid, horizon=20, n_trajectories=3, T=60,
                                rng=np.random.default_rng(0))
     np.testing.assert_array_equal(again.mean, sweep.mean)
