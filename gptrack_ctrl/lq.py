@@ -624,13 +624,13 @@ class LQSweep:
     def to_markdown(self) -> str:
         """The sweep as a Markdown table (the best row in bold), with the falls out of the references."""
         law = "infinite horizon" if self.horizon is None else f"receding horizon H = {self.horizon}"
-        n, falls = self.table.costs.shape[1], self.table.falls
+        n = self.table.costs.shape[1]
         rows = [f"LQ sweep, Hr = {self.Hr}, {law}", "", "| R | average stage cost | std. error | falls |",
                 "|---|---|---|---|"]
-        for i, (r, mu, se) in enumerate(zip(self.R, self.mean, self.stderr)):
+        for i, (r, mu, se, k) in enumerate(zip(self.R, self.mean, self.stderr, self.falls)):
             b = "**" if i == self.best else ""
-            rows.append(f"| {b}{r:.3g}{b} | {b}{mu:.4f}{b} | {se:.4f} | {falls[i]}/{n} |")
-        rows.append(f"| zero input | {self.zero_cost:.4f} | {self.zero_stderr:.4f} | {falls[-1]}/{n} |")
+            rows.append(f"| {b}{r:.3g}{b} | {b}{mu:.4f}{b} | {se:.4f} | {k}/{n} |")
+        rows.append(f"| zero input | {self.zero_cost:.4f} | {self.zero_stderr:.4f} | {self.table.falls[-1]}/{n} |")
         return "\n".join(rows)
 
     def __str__(self) -> str:
