@@ -199,6 +199,12 @@ def linear_moments(K: Array, b: Array, u_max: Array, mean: Array, cov: Array) ->
     return M, S, cov_xv * gain[None, :]
 
 
+def _floored_std(var: Array) -> Array:
+    """``sqrt(max(var, 0) + 1e-300)``: a standard deviation that stays positive, with finite gradients, at 0."""
+    # where (not maximum) so that the gradient at var = 0 is the branch's own, not half of it
+    return jnp.sqrt(jnp.where(var >= 0.0, var, 0.0) + 1e-300)
+
+
 def clip_moments(mean_v: Array, var_v: Array, u_max: Array) -> tuple[Array, Array, Array]:
     r"""Exact moments of ``u = clip(v, -u_max, u_max)`` for one Gaussian ``v ~ N(mean_v, var_v)``.
 
@@ -228,8 +234,7 @@ def clip_moments(mean_v: Array, var_v: Array, u_max: Array) -> tuple[Array, Arra
     Z : Array []
         ``P(|v| < u_max)``, the gain of the input-output covariance.
     """
-    # where (not maximum) so that the gradient at var_v = 0 is the branch's own, not half of it
-    s = jnp.sqrt(jnp.where(var_v >= 0.0, var_v, 0.0) + 1e-300)
+    s = _floored_std(var_v)
     alpha, beta = (-u_max - mean_v) / s, (u_max - mean_v) / s
     pdf_a, pdf_b = norm.pdf(alpha), norm.pdf(beta)
     low, high = norm.cdf(alpha), norm.cdf(-beta)  # P(v < -u_max), P(v > u_max)
@@ -975,7 +980,7 @@ def nested_quadratic_v_moments(K: Array, L: Array, G: Array, b: Array, c: Array,
     g = G[0]
     mean_w, var_w, cov_xw = _inner_gaussian(g, inner, mean, cov)
     M_w, S_w, Z_w = clip_moments(mean_w, var_w, c)
-    s = jnp.sqrt(jnp.where(var_w >= 0.0, var_w, 0.0) + 1e-300)
+    s = _floored_std(var_w)
     A = _symmetric_from_pairs(L, mean.shape[0])[0]
     tails = norm.pdf((-c - mean_w) / s) - norm.pdf((c - mean_w) / s)
     cov_qf = Z_w * (g @ cov_xq[idx, 0]) + (cov_xw @ A @ cov_xw) * tails / s
