@@ -56,9 +56,9 @@ def make_policy(kind, rng):
     if kind == "saturated-quadratic":
         return SaturatedQuadraticPolicy(2.0 * lin.K, 0.4 * rng.standard_normal((1, 10)), [0.2], 0.5)
     if kind == "nested-saturated":
-        return NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5), [0, 2, 3], c=0.2)
+        return NestedSaturatedPolicy.from_linear(make_policy("saturated", rng), [0, 2, 3], c=0.2)
     if kind == "nested-quadratic":
-        nested = NestedSaturatedPolicy.from_linear(SaturatedLinearPolicy(2.0 * lin.K, [0.2], 0.5), [0, 2, 3], c=0.2)
+        nested = make_policy("nested-saturated", rng)  # neither draws from rng
         return NestedQuadraticPolicy(nested.K, 0.4 * rng.standard_normal((1, 10)), nested.G, nested.b, nested.log_c,
                                      nested.u_max, inner=nested.inner)
     return lin if kind == "linear" else QuadraticPolicy(lin.K, 0.2 * rng.standard_normal((1, 10)), [0.1], [2.0])
