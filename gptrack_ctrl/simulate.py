@@ -224,12 +224,14 @@ class EvaluationTable:
     Attributes
     ----------
     names : list of str
-    costs : ndarray [n_controllers, n_trajectories]
-        Average stage cost of each rollout.
+    costs : ndarray [n_controllers, n_trajectories * repeats]
+        Average stage cost of each rollout; the ``repeats`` rollouts of one reference are adjacent.
     T : int
         Rollout length in steps.
-    fell : ndarray [n_controllers, n_trajectories] of bool
+    fell : ndarray [n_controllers, n_trajectories * repeats] of bool
         Whether a link angle left ``|theta| <= pi/2`` in that rollout (a dropped pole).
+    repeats : int
+        Rollouts per reference, each with its own noise (1: one rollout per reference).
     """
 
     names: list[str]
@@ -237,6 +239,7 @@ class EvaluationTable:
     T: int
     fell: np.ndarray
     trajectories: dict[str, list[Trajectory]] = field(default_factory=dict, repr=False)
+    repeats: int = 1
 
     @property
     def mean(self) -> np.ndarray:
@@ -245,14 +248,24 @@ class EvaluationTable:
 
     @property
     def stderr(self) -> np.ndarray:
-        """Standard error of that mean per controller."""
-        n = self.costs.shape[1]
-        return self.costs.std(axis=1, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(len(self.names))
+        """Standard error of that mean per controller, over the references (each one's mean over its repeats)."""
+        per_reference = self.costs.reshape(len(self.names), -1, self.repeats).mean(axis=2)
+        n = per_reference.shape[1]
+        return per_reference.std(axis=1, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(len(self.names))
 
     @property
     def falls(self) -> np.ndarray:
         """Number of rollouts with a dropped pole per controller."""
         return self.fell.sum(axis=1)
+
+    @property
+    def fall_rates(self) -> np.ndarray:
+        """Fraction of each reference's ``repeats`` rollouts that dropped the pole [n_controllers, n_trajectories].
+
+        Over repeated noise this is the chance of a fall on that reference, which one rollout per reference
+        can only show as 0 or 1.
+        """
+        return self.fell.reshape(len(self.names), -1, self.repeats).mean(axis=2)
 
     def __getitem__(self, name: str) -> float:
         return float(self.mean[self.names.index(name)])
@@ -273,7 +286,7 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
              reference: LinearReference, n_trajectories: int, T: int, rng: np.random.Generator,
              cost: StageCost | None = None, *, x0_std: float = 0.1, keep_trajectories: bool = False,
              progress: bool = False, measurement: object = None,
-             measurement_std: float | None = None) -> EvaluationTable:
+             measurement_std: float | None = None, repeats: int = 1) -> EvaluationTable:
     """Evaluate controllers on the same sampled references, initial states and noise.
 
     Parameters
@@ -302,6 +315,11 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
         Every controller sees ``y = C_y x + v`` in place of the noisy state (:func:`simulate`).
     measurement_std : float, optional
         Measurement noise std; ``plant.noise_std`` when omitted.
+    repeats : int
+        Rollouts per reference, from the same initial state: the first with the noise that a single
+        evaluation uses (so it reproduces ``repeats=1``), the others with independent noise (children of
+        that rollout's noise seed). A fall on one reference and noise draw says little about how likely it is;
+        :attr:`EvaluationTable.fall_rates` estimates that chance per reference.
 
     Returns
     -------
@@ -311,27 +329,30 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
     if not named:
         raise ValueError("controllers must name at least one controller")
     n_trajectories, T = positive_int("n_trajectories", n_trajectories), positive_int("T", T)
+    repeats = positive_int("repeats", repeats)
     rng = check_rng("rng", rng)
     if reference.n != plant.n:
         raise ValueError(f"reference.S maps to {reference.n} states but the plant has n = {plant.n}")
     cost = default_cost(plant, reference.S) if cost is None else cost
     Hrs = {name: _check_controller(f"controllers[{name!r}]", c, plant) for name, c in named.items()}
     Hr_max = max(Hrs.values())
-    costs = np.empty((len(named), n_trajectories))
-    fell = np.zeros((len(named), n_trajectories), dtype=bool)
+    costs = np.empty((len(named), n_trajectories * repeats))
+    fell = np.zeros((len(named), n_trajectories * repeats), dtype=bool)
     kept: dict[str, list[Trajectory]] = {name: [] for name in named}
     for i in tqdm(range(n_trajectories), desc="evaluate", disable=not progress, leave=False):
         ref_seed, seed = (int(s) for s in rng.integers(2**63 - 1, size=2))
         r = reference.sample(T + Hr_max - 1, np.random.default_rng(ref_seed))  # prefix-stable in length
         x0 = x0_std * rng.standard_normal(plant.n)
-        for j, (name, c) in enumerate(named.items()):
-            traj = simulate(plant, c, r[: T + Hrs[name] - 1], x0, np.random.default_rng(seed), cost=cost,
-                            measurement=measurement, measurement_std=measurement_std)
-            costs[j, i] = traj.average_cost
-            fell[j, i] = plant.fell(traj.x)
-            if keep_trajectories:
-                kept[name].append(traj)
-    return EvaluationTable(list(named), costs, T, fell, kept if keep_trajectories else {})
+        noise_seeds = [seed, *np.random.SeedSequence(seed).spawn(repeats - 1)]
+        for k, noise_seed in enumerate(noise_seeds):
+            for j, (name, c) in enumerate(named.items()):
+                traj = simulate(plant, c, r[: T + Hrs[name] - 1], x0, np.random.default_rng(noise_seed), cost=cost,
+                                measurement=measurement, measurement_std=measurement_std)
+                costs[j, i * repeats + k] = traj.average_cost
+                fell[j, i * repeats + k] = plant.fell(traj.x)
+                if keep_trajectories:
+                    kept[name].append(traj)
+    return EvaluationTable(list(named), costs, T, fell, kept if keep_trajectories else {}, repeats)
 
 
 def _check_controller(name: str, ctrl: object, plant: Plant) -> int:

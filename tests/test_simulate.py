@@ -110,6 +110,33 @@ def test_evaluate_counts_dropped_poles(setup):
     np.testing.assert_array_equal(DoubleCartPole().angle_indices, [2, 4])
 
 
+def test_evaluate_repeats_each_reference_with_the_evaluations_noise_first(setup):
+    plant, ref = setup
+    c = plant.tracking_output
+    lq = design_lq_tracker(plant.linearize(), 1, Q=np.outer(c, c), R=1e-2, reference=ref, horizon=20,
+                           u_max=plant.u_max)
+    ctrls = {"zero": ZeroController(), "LQ": lq}
+    once = evaluate(ctrls, plant, ref, 3, 40, np.random.default_rng(4), keep_trajectories=True)
+    table = evaluate(ctrls, plant, ref, 3, 40, np.random.default_rng(4), repeats=4, keep_trajectories=True)
+    assert table.costs.shape == table.fell.shape == (2, 12) and table.repeats == 4
+    runs = table.costs.reshape(2, 3, 4)
+    np.testing.assert_array_equal(runs[:, :, 0], once.costs)              # the single evaluation, reproduced
+    assert np.all(np.ptp(runs[1], axis=1) > 0)                            # the other repeats see other noise
+    for i in range(3):                                                    # ... on the same reference and start
+        for k in range(4):
+            kept = table.trajectories["LQ"][4 * i + k]
+            np.testing.assert_array_equal(kept.r, once.trajectories["LQ"][i].r)
+            np.testing.assert_array_equal(kept.x[0], once.trajectories["LQ"][i].x[0])
+    np.testing.assert_array_equal(table.fall_rates, table.fell.reshape(2, 3, 4).mean(axis=2))
+    np.testing.assert_array_equal(table.fall_rates[0], 1.0)               # the zero input always drops the pole
+    np.testing.assert_array_equal(table.falls, [12, 0])
+    per_reference = runs.mean(axis=2)                                     # std. error over the references
+    np.testing.assert_allclose(table.stderr, per_reference.std(axis=1, ddof=1) / np.sqrt(3))
+    np.testing.assert_array_equal(once.fall_rates, once.fell.astype(float))
+    with pytest.raises(ValueError, match="repeats"):
+        evaluate(ctrls, plant, ref, 3, 40, np.random.default_rng(4), repeats=0)
+
+
 def test_bad_inputs_raise(setup):
     plant, ref = setup
     with pytest.raises(ValueError, match="at least Hr = 3"):
