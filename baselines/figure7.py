@@ -9,8 +9,9 @@ drawn from the stationary law (``reference.stationary()``: large initial steps),
 
 Each (Hr, policy, seed) fit and each (Hr, LQ law) tuning is one independent task run by
 :mod:`gptrack_ctrl.sweep` on local processes (``--jobs``) or a Dask cluster (``--scheduler``). Every finished
-task is appended to ``OUT/records.jsonl``; ``--resume`` skips the tasks already there. The summary is
-``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (printed) and ``OUT/figure7.png``.
+task is appended to ``OUT/records.jsonl`` (a learned record keeps its policy: ``learned_controller`` rebuilds
+the tracker, and ``baselines/fall_hazard.py`` runs it again); ``--resume`` skips the tasks already there. The
+summary is ``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (printed) and ``OUT/figure7.png``.
 
     python baselines/figure7.py --jobs 2                   # the whole figure: Hr 1..7 x 2 policies x 5 seeds
     python baselines/figure7.py --jobs 2 --resume          # continue an interrupted sweep
@@ -47,7 +48,8 @@ from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, plot_preview_sweep, save_figure
-from gptrack_ctrl.regulator import POLICIES, SelfTuningRegulator
+from gptrack_ctrl.policies import Policy, policy_from_dict
+from gptrack_ctrl.regulator import POLICIES, LearnedTracker, SelfTuningRegulator
 from gptrack_ctrl.simulate import evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
@@ -136,8 +138,20 @@ def learned_task(Hr: int, policy: str, seed: int, iterations: int, n_eval: int, 
         stc.fit(iterations=iterations, rng=np.random.default_rng(seed))
         record = {"kind": "learned", "Hr": Hr, "controller": policy, "seed": seed, "options": dict(options)}
         record.update(_evaluate_both(policy, stc.controller, plant, reference, n_eval, T, eval_seed))
-        record.update(fit_s=float(stc.fit_seconds), history=stc.history_dicts(), task_s=time.perf_counter() - t0)
+        record.update(fit_s=float(stc.fit_seconds), history=stc.history_dicts(),
+                      policy=policy_record(stc.controller.policy), task_s=time.perf_counter() - t0)
     return record
+
+
+def policy_record(policy: Policy) -> dict[str, Any]:
+    """A learned policy as JSON: ``policy.to_dict()`` with its arrays as lists (the floats round-trip exactly)."""
+    return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in policy.to_dict().items()}
+
+
+def learned_controller(record: dict) -> LearnedTracker:
+    """The cart-pole tracker of a :func:`learned_task` record, rebuilt from its ``policy``."""
+    plant, reference, _ = paper_problem("cartpole")
+    return LearnedTracker(policy_from_dict(record["policy"]), n=plant.n, p=reference.p, Hr=record["Hr"], dt=plant.dt)
 
 
 def run_record(fn: str, kwargs: dict) -> dict:

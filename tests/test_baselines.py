@@ -59,6 +59,25 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
     assert figure7.main(argv + ["--resume"]) == 0                   # every task is there: nothing runs again
     assert "(4 already in" in capsys.readouterr().out
     assert (tmp_path / "records.jsonl").read_text().count("\n") == 4
+    # the records keep each learned policy, and fall_hazard.py reruns every tracker on the same references
+    learned = next(r for r in records if r["controller"] == "nested-saturated")
+    tracker = figure7.learned_controller(learned)
+    assert type(tracker.policy).__name__ == "NestedSaturatedPolicy" and tracker.Hr == 2
+    fall_hazard = import_baseline("fall_hazard")
+    assert fall_hazard.main(["--figure7", str(tmp_path), "--repeats", "2", "--jobs", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "warning" not in text                                    # the first runs reproduce the records
+    results = [json.loads(line) for line in (tmp_path / "hazard" / "hazard.jsonl").read_text().splitlines()]
+    assert sorted(r["controller"] for r in results) == ["LQ H=20", "nested-quadratic", "nested-saturated"]
+    for r in results:
+        record = next(x for x in records if x["controller"] == r["controller"])
+        for kind, key in (("rest", "costs"), ("steps", "stationary_costs")):
+            assert r[kind]["reproduces_record"] and len(r[kind]["fell"]) == 4
+            np.testing.assert_array_equal(r[kind]["costs"][::2], record[key])
+            assert r[kind]["costs"][1::2] != record[key]             # the second run of each has other noise
+    table = (tmp_path / "hazard" / "hazard.md").read_text()
+    assert "| 2 | LQ H=20 | - |" in table and "| 2 | nested-saturated | 1 |" in table
+    assert (tmp_path / "hazard" / "hazard.png").stat().st_size > 0
 
 
 @pytest.mark.filterwarnings("ignore:the receding-horizon law")  # the tiny model-LQ horizon
