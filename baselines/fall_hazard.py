@@ -61,14 +61,15 @@ def hazard_task(record: dict, repeats: int) -> dict:
             first = table.costs[0].reshape(-1, repeats)[:, 0]
             recorded = np.asarray(record["costs" if kind == "rest" else "stationary_costs"])
             out[kind] = {"costs": table.costs[0].tolist(), "fell": table.fell[0].astype(int).tolist(),
+                         "fall_rates": table.fall_rates[0].tolist(),
                          "reproduces_record": bool(np.allclose(first, recorded, rtol=0, atol=1e-12))}
         out["seconds"] = time.perf_counter() - t0
     return out
 
 
-def _rates(fell: list[list[int]], repeats: int) -> np.ndarray:
-    """Fall rate per reference [n_eval], pooled over the given trackers' runs."""
-    return np.mean([np.reshape(f, (-1, repeats)) for f in fell], axis=(0, 2))
+def _rates(group: list[dict], kind: str) -> np.ndarray:
+    """Fall rate per reference [n_eval], pooled over the given trackers' runs (each has the same repeats)."""
+    return np.mean([r[kind]["fall_rates"] for r in group], axis=0)
 
 
 def summary(results: list[dict]) -> str:
@@ -89,7 +90,7 @@ def summary(results: list[dict]) -> str:
             row = [str(Hr), name, seeds]
             for kind in KINDS:
                 fell = [r[kind]["fell"] for r in group]
-                rates = _rates(fell, repeats)
+                rates = _rates(group, kind)
                 per_seed = " + ".join(str(int(np.sum(f))) for f in fell) if len(fell) > 1 else ""
                 worst = int(np.argmax(rates))
                 row += [f"{int(np.sum(fell))}/{int(np.size(fell))}" + (f" ({per_seed})" if per_seed else ""),
@@ -113,7 +114,7 @@ def plot(results: list[dict], path: Path) -> Path:
             for j, name in enumerate(names):
                 group = [r for r in results if r["Hr"] == Hr and r["controller"] == name]
                 if group:
-                    rates = _rates([r[kind]["fell"] for r in group], repeats)
+                    rates = _rates(group, kind)
                     ax.bar(np.arange(rates.size) + (j - (len(names) - 1) / 2) * width, rates, width, label=name)
             ax.set_title(f"Hr = {Hr}, {'from rest' if kind == 'rest' else 'large steps'}", fontsize="small")
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
