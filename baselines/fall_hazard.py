@@ -72,6 +72,12 @@ def _rates(group: list[dict], kind: str) -> np.ndarray:
     return np.mean([r[kind]["fall_rates"] for r in group], axis=0)
 
 
+def _controllers(results: list[dict]) -> list[str]:
+    """The trackers' names in table order: the LQ laws first, then the learned policies alphabetically."""
+    found = {r["controller"] for r in results}
+    return [n for n in LQ_NAMES if n in found] + sorted(found - set(LQ_NAMES))
+
+
 def summary(results: list[dict]) -> str:
     """Markdown: per Hr, the LQ tracker and each learned policy (pooled over its seeds), both kinds of reference."""
     repeats = results[0]["repeats"]
@@ -82,9 +88,7 @@ def summary(results: list[dict]) -> str:
              "large steps: falls | references with a fall | worst reference | mean cost |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for Hr in sorted({r["Hr"] for r in results}):
-        names = [n for n in LQ_NAMES if any(r["Hr"] == Hr and r["controller"] == n for r in results)]
-        names += sorted({r["controller"] for r in results if r["Hr"] == Hr} - set(LQ_NAMES))
-        for name in names:
+        for name in _controllers([r for r in results if r["Hr"] == Hr]):
             group = [r for r in results if r["Hr"] == Hr and r["controller"] == name]
             seeds = ", ".join(str(r["seed"]) for r in group) if group[0]["seed"] is not None else "-"
             row = [str(Hr), name, seeds]
@@ -105,7 +109,7 @@ def plot(results: list[dict], path: Path) -> Path:
     pooled)."""
     plt = _pyplot()
     repeats, Hrs = results[0]["repeats"], sorted({r["Hr"] for r in results})
-    names = list(dict.fromkeys(r["controller"] for r in sorted(results, key=lambda r: r["controller"] not in LQ_NAMES)))
+    names = _controllers(results)
     fig, axes = plt.subplots(len(KINDS), len(Hrs), figsize=(2.6 * len(Hrs) + 1, 5.5), sharey=True, squeeze=False)
     width = 0.8 / len(names)
     for col, Hr in enumerate(Hrs):
