@@ -85,6 +85,12 @@ VARIANTS: dict[str, dict] = {
                                             "horizon": 4.5, "train_spread": 0.7},
     "nested default (4.5 s), spread 0.85": {"policy": "nested-saturated", "nested_c": 1.0, "train_noise": 1.25,
                                              "horizon": 4.5, "train_spread": 0.85},
+    "nested default (4.5 s), reference speeds x1 and x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                              "train_noise": [1.0, 1.5], "horizon": 4.5},
+    "nested default (4.5 s), reference speeds x1.25 and x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                                 "train_noise": [1.25, 1.5], "horizon": 4.5},
+    "nested default (4.5 s), reference speeds x1 and x2": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                            "train_noise": [1.0, 2.0], "horizon": 4.5},
 }
 
 

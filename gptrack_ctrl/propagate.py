@@ -44,6 +44,7 @@ the call, they would add an ``E(E+1)/2 x N x N`` buffer to the call's scratch me
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -164,9 +165,14 @@ def _rollout(policy: Policy, cost: StageCost, belief0: Belief, problem: Problem,
 
 
 def _total(policy: Policy, cost: StageCost, belief0: Belief, problem: Problem, H: int) -> jax.Array:
-    """``V``; a batch of start beliefs is an equally weighted mixture: the mean of the components' ``V``."""
+    """``V``; a batch of start beliefs is an equally weighted mixture: the mean of the components' ``V``, each
+    with its own preview noise when ``problem.B_r`` is a batch [B, q_r, p] too."""
     if belief0.mean.ndim == 2:
-        costs = jax.vmap(lambda b: _rollout(policy, cost, b, problem, H)[0])(belief0)
+        if problem.B_r.ndim == 3:
+            costs = jax.vmap(lambda b, B_r: _rollout(policy, cost, b, problem._replace(B_r=B_r), H)[0])(
+                belief0, problem.B_r)
+        else:
+            costs = jax.vmap(lambda b: _rollout(policy, cost, b, problem, H)[0])(belief0)
         return jnp.sum(costs) / belief0.mean.shape[0]
     return jnp.sum(_rollout(policy, cost, belief0, problem, H)[0])
 
@@ -176,14 +182,18 @@ _value_and_grad = jax.jit(jax.value_and_grad(_total), static_argnums=4)
 _trajectory = jax.jit(_rollout, static_argnums=4)
 
 
-def _problem(model: Any, reference: LinearReference, Hr: int, obs_noise_var: object = None,
-             input_weight: object = 0.0, delta_scale: object = None) -> Problem:
+def _problem(model: Any, reference: LinearReference | Sequence[LinearReference], Hr: int,
+             obs_noise_var: object = None, input_weight: object = 0.0, delta_scale: object = None) -> Problem:
     """The propagation's data: the GP's factors and pair weights (the model's float64 JAX arrays) and the
     rest as float64 numpy arrays, which the jitted functions take as float64 (a JAX array made here, outside
-    the float64 scope of the call, would be float32)."""
+    the float64 scope of the call, would be float32). A sequence of references (one per start belief, the
+    same filter up to its noise, as :func:`_check` makes sure) gives ``B_r`` [B, q_r, p]."""
     gp: GPModel = getattr(model, "gp", model)
     P = model.input_map if hasattr(model, "input_map") else np.eye(gp.D)
-    A_r, B_r, _ = reference.augment(Hr)
+    if isinstance(reference, LinearReference):
+        A_r, B_r, _ = reference.augment(Hr)
+    else:
+        A_r, B_r = reference[0].augment(Hr).A_r, np.stack([ref.augment(Hr).B_r for ref in reference])
     obs_var = None if obs_noise_var is None else \
         np.concatenate([as_nonnegative("obs_noise_var", obs_noise_var, gp.E), np.zeros(A_r.shape[0])])
     rho = nonnegative_float("input_weight", input_weight)
@@ -212,6 +222,18 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
     if gp.D != n_in + policy.m:
         raise ValueError(f"the GP maps {gp.D} inputs to {gp.E} outputs, but the policy has m = {policy.m}: "
                          f"expected D = n + m = {n_in + policy.m} (n = {n_in} states seen by the GP)")
+    mean0, cov0 = np.asarray(mean0, dtype=float), np.asarray(cov0, dtype=float)
+    if not isinstance(reference, LinearReference):  # one reference per start belief
+        refs = list(reference)
+        if mean0.ndim != 2 or len(refs) != mean0.shape[0]:
+            raise ValueError(f"a sequence of {len(refs)} references needs as many start beliefs, mean0 [B, q]; "
+                             f"got mean0 of shape {list(mean0.shape)}")
+        if not all(isinstance(ref, LinearReference) for ref in refs):
+            raise TypeError("reference must be a LinearReference or a sequence of them")
+        reference = refs[0]
+        if not all(np.array_equal(ref.A_f, reference.A_f) and np.array_equal(ref.S, reference.S) for ref in refs):
+            raise ValueError("the references of a batch of start beliefs may differ only in their noise B_f: "
+                             "their A_f and S must be the same")
     if reference.n != n:
         raise ValueError(f"reference.S maps to {reference.n} states, the model has n = {n}")
     q = policy.q
@@ -220,7 +242,6 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
     Hr = (q - n) // reference.p
     if cost.dim != q:
         raise ValueError(f"cost acts on {cost.dim} variables, the augmented state has q = {q}")
-    mean0, cov0 = np.asarray(mean0, dtype=float), np.asarray(cov0, dtype=float)
     if mean0.ndim == 2:  # a batch of start beliefs
         if cov0.ndim != 3 or cov0.shape[0] != mean0.shape[0]:
             raise ValueError(f"with a batch of start means [B, q] = {list(mean0.shape)}, cov0 must be [B, q, q], "
@@ -245,7 +266,9 @@ def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost:
         Any of the policies of :mod:`gptrack_ctrl.policies`, on the augmented state of dimension ``q = n + p*Hr``.
     model : DynamicsModel or GPModel
         GP dynamics model of ``x_{k+1} - x_k`` given ``(x_k, u_k)``.
-    reference : LinearReference
+    reference : LinearReference or sequence of LinearReference
+        The preview model; with a batch of ``B`` start beliefs, optionally one reference per component, of the
+        same filter ``A_f`` and ``S`` and each with its own noise ``B_f`` (a mixture of reference speeds).
     cost : StageCost
         Stage cost on the augmented state with an analytic expectation, a JAX pytree, e.g.
         :func:`gptrack_ctrl.costs.tracking_cost` (the paper's) or :class:`~gptrack_ctrl.costs.TipTrackingCost`.

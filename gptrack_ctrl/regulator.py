@@ -239,11 +239,14 @@ class SelfTuningRegulator:
         cost is averaged over both start beliefs). References without a stationary law use their own.
     train_spread : float
         Scale of the standard deviation of the stationary law used for training, ``r_0 ~ N(0, s^2 Sigma)``.
-    train_noise : float, optional
+    train_noise : float or sequence of float, optional
         Scale of the reference filter's noise input in training: the rollouts track, and the belief
         propagation predicts, references with ``B_f`` scaled by this factor (faster reference moves than the
         reference class's for values above 1). ``Sigma`` of ``train_spread`` stays the class's own, so a
         stationary-start training reference also widens over the rollout, towards ``train_noise^2 Sigma``.
+        A sequence of factors is an equal mixture of reference speeds: one training law per factor (and per
+        ``train_start`` law), the rollouts cycle through them, and the expected cost is the mean over the
+        start beliefs, each propagated with its own filter noise.
         No effect on a noise-free filter (``B_f = 0``, the sinusoid). By default the plant's for the policy
         (``PAPER_SETTINGS``): 1.25 for the nested policies on the cart-pole, where it makes the linear one's
         falls after fast reference moves rarer, and 1 (the class's filter) otherwise.
@@ -334,7 +337,8 @@ class SelfTuningRegulator:
         The laws of the learning rollouts' references (``train_start``, ``train_spread``, ``train_noise``).
     model_reference : LinearReference
         The reference filter the belief propagation predicts the preview with: the class's, its noise scaled
-        by ``train_noise``.
+        by ``train_noise`` (by its first factor; with several factors each start belief is propagated with
+        its own training law's filter).
     fit_seconds : float
         Wall time of the last :meth:`fit`.
     """
@@ -393,17 +397,21 @@ class SelfTuningRegulator:
             raise ValueError(f"train_spread must be positive, got {train_spread}")
         if train_noise is None:
             train_noise = paper.get("train_noise", 1.0)
-        if not (np.isfinite(train_noise) and train_noise > 0):
-            raise ValueError(f"train_noise must be positive, got {train_noise}")
-        self.train_noise = float(train_noise)
+        noises = np.atleast_1d(np.asarray(train_noise, dtype=float))
+        if noises.ndim != 1 or not noises.size or not np.all(np.isfinite(noises) & (noises > 0)):
+            raise ValueError(f"train_noise must be a positive factor or a sequence of them, got {train_noise!r}")
+        self.train_noise = float(noises[0]) if np.ndim(train_noise) == 0 else tuple(float(f) for f in noises)
         stationary = None if reference.stationary_cov() is None else reference.stationary(train_spread)
         if stationary is None:
             train_start = "rest"  # no stationary law: the reference's own initial law is the training law
         self.train_start = train_start
-        self.train_references = [ref.with_noise(self.train_noise) for ref in
+        self.train_references = [ref.with_noise(f) for f in noises for ref in
                                  {"rest": [reference], "stationary": [stationary],
                                   "mixture": [reference, stationary]}[train_start]]
         self.model_reference = self.train_references[0]  # the filter the belief propagation predicts with
+        # one filter per start belief when the training laws differ in their noise, else the one filter
+        self._propagation_reference = self.train_references if np.unique(noises).size > 1 else \
+            self.model_reference
         if isinstance(state_inputs, str):
             if state_inputs != "auto":
                 raise ValueError(f"state_inputs must be 'auto', None or state indices, got {state_inputs!r}")
@@ -605,8 +613,8 @@ class SelfTuningRegulator:
         else:
             self._policy, predicted = result.policy, result.value / self.H
             if self.input_weight or self.model_ensemble:  # the GP's state cost, comparable with the realised
-                predicted = long_term_cost(self._policy, self.model, self.model_reference, self.cost, mean0, cov0,
-                                           self.H, obs_noise_var=self.obs_noise_var) / self.H
+                predicted = long_term_cost(self._policy, self.model, self._propagation_reference, self.cost, mean0,
+                                           cov0, self.H, obs_noise_var=self.obs_noise_var) / self.H
         return predicted, t_gp, result, fallback
 
     def model_lq_policies(self) -> list[Policy]:
@@ -684,15 +692,15 @@ class SelfTuningRegulator:
             values = []
             for p in candidates:
                 try:
-                    values.append(np.mean(ensemble_costs(p, self.model, self.model_reference, self.cost, mean0, cov0,
-                                                         self.H, delta_scales, obs_noise_var=obs_noise_var,
+                    values.append(np.mean(ensemble_costs(p, self.model, self._propagation_reference, self.cost, mean0,
+                                                         cov0, self.H, delta_scales, obs_noise_var=obs_noise_var,
                                                          input_weight=self.input_weight)))
                 except FloatingPointError:
                     values.append(np.inf)
             if np.isfinite(min(values)):
                 starts.append(candidates[int(np.argmin(values))])
         t0 = time.perf_counter()
-        results = optimize_from_starts(starts, self.model, self.model_reference, self.cost, mean0, cov0, self.H,
+        results = optimize_from_starts(starts, self.model, self._propagation_reference, self.cost, mean0, cov0, self.H,
                                        workers=self.search_workers, rng=rng, maxiter=self.opt_maxiter,
                                        restarts=self.opt_restarts, perturbations=perturbations,
                                        obs_noise_var=obs_noise_var, input_weight=self.input_weight,

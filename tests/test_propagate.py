@@ -216,6 +216,30 @@ def test_a_batch_of_start_beliefs_is_the_mean_of_their_costs(problem):
         predict_trajectory(policy, gp, ref, cost, np.stack([mean, mean_b]), np.stack([cov, cov_b]), 5)
 
 
+def test_one_reference_per_start_belief_is_the_mean_of_their_costs(problem):
+    """A batch of start beliefs with a reference each (the same filter, other noise) costs the mean of the
+    beliefs propagated one by one with their own reference, value and gradient."""
+    gp, ref, mean, cov = problem
+    fast = ref.with_noise(1.5)
+    policy = make_policy("linear", np.random.default_rng(4))
+    cost = tracking_cost(np.diag([1.0, 0.0]), ref.augment(HR).C_r, sigma_c=0.5)
+    mean_b, cov_b = mean + 0.3, 0.5 * cov
+    v1, g1 = long_term_cost(policy, gp, ref, cost, mean, cov, 5, grad=True)
+    v2, g2 = long_term_cost(policy, gp, fast, cost, mean_b, cov_b, 5, grad=True)
+    means, covs = np.stack([mean, mean_b]), np.stack([cov, cov_b])
+    v, g = long_term_cost(policy, gp, [ref, fast], cost, means, covs, 5, grad=True)
+    assert v == pytest.approx(0.5 * (v1 + v2), rel=1e-12)
+    np.testing.assert_allclose(g, 0.5 * (g1 + g2), rtol=1e-10, atol=1e-14)
+    assert abs(v2 - long_term_cost(policy, gp, ref, cost, mean_b, cov_b, 5)) > 1e-3   # the noise matters here
+    with pytest.raises(ValueError, match="needs as many start beliefs"):
+        long_term_cost(policy, gp, [ref, fast], cost, mean, cov, 5)
+    with pytest.raises(ValueError, match="needs as many start beliefs"):
+        long_term_cost(policy, gp, [ref, fast, ref], cost, means, covs, 5)
+    other = LinearReference(0.5 * ref.A_f, ref.B_f, ref.S)
+    with pytest.raises(ValueError, match="may differ only in their noise"):
+        long_term_cost(policy, gp, [ref, other], cost, means, covs, 5)
+
+
 def test_the_models_pair_weights_are_kept_and_are_the_propagations_own(problem):
     gp, ref, mean, cov = problem
     W = gp.pair_weights

@@ -183,6 +183,42 @@ def test_training_reference_noise_scale(problem):
     assert [r.B_f[0, 0] for r in mix.train_references] == pytest.approx([1.5 * ref.B_f[0, 0]] * 2)
     with pytest.raises(ValueError, match="train_noise"):
         SelfTuningRegulator(plant, ref, 1, train_noise=0.0)
+    with pytest.raises(ValueError, match="train_noise"):
+        SelfTuningRegulator(plant, ref, 1, train_noise=[1.0, -1.5])
+
+
+def test_a_mixture_of_training_reference_speeds(problem, monkeypatch):
+    """A sequence of ``train_noise`` factors gives one training law per factor, a start belief each, and the
+    policy search propagates each belief with its own filter; equal factors give the one filter."""
+    import gptrack_ctrl.regulator as regulator
+
+    plant, ref = problem
+    stc = SelfTuningRegulator(plant, ref, 2, train_noise=[1.0, 1.5], model_lq_R=(), progress=False)
+    assert stc.train_noise == (1.0, 1.5)
+    np.testing.assert_allclose([r.B_f[0, 0] for r in stc.train_references], [ref.B_f[0, 0], 1.5 * ref.B_f[0, 0]])
+    mean, cov = stc.initial_belief()
+    assert mean.shape == (2, 6) and cov.shape == (2, 6, 6)
+    np.testing.assert_array_equal(cov[0][:5, :5], cov[1][:5, :5])    # r_0 from the class's stationary law
+    assert cov[1][5, 5] > cov[0][5, 5]                               # the next sample's wider, faster move
+    mix = SelfTuningRegulator(plant, ref, 1, train_start="mixture", train_noise=[1.0, 1.5], progress=False)
+    assert [r.B_f[0, 0] / ref.B_f[0, 0] for r in mix.train_references] == pytest.approx([1.0, 1.0, 1.5, 1.5])
+    assert mix.initial_belief()[0].shape == (4, 5)
+    seen = []
+
+    def record(policy, model, reference, *args, **kwargs):
+        seen.append(reference)
+        raise FloatingPointError("stub")
+
+    monkeypatch.setattr("gptrack_ctrl.optimize.optimize_policy", record)
+    stc._policy = stc._initial_policy(np.random.default_rng(0))
+    with pytest.warns(regulator.PolicyOptimizationWarning):
+        stc._improve(*stc.initial_belief(), np.random.default_rng(0))
+    assert seen == [stc.train_references]
+    same = SelfTuningRegulator(plant, ref, 2, train_noise=[1.25, 1.25], model_lq_R=(), progress=False)
+    same._policy = same._initial_policy(np.random.default_rng(0))
+    with pytest.warns(regulator.PolicyOptimizationWarning):
+        same._improve(*same.initial_belief(), np.random.default_rng(0))
+    assert seen[-1] is same.model_reference
     walk = LinearReference([[1.0]], [[0.1]], cart_position_map(plant.n), cov0=[[0.0]], invariant_cov=None)
     SelfTuningRegulator(plant, walk, 1, train_noise=1.5)          # no stationary law: trains from its own
     # a pole on the unit circle and noise on the other mode: invariant, but not once the noise is scaled
