@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,7 +51,8 @@ class OptimizationResult:
     seconds: float = 0.0
 
 
-def ensemble_costs(policy: Policy, model: Any, reference: LinearReference, cost: StageCost, mean0: object,
+def ensemble_costs(policy: Policy, model: Any,
+                   reference: LinearReference | Sequence[LinearReference], cost: StageCost, mean0: object,
                    cov0: object, H: int, delta_scales: object = None, *, grad: bool = False,
                    **options: Any) -> list[Any]:
     """:func:`~gptrack_ctrl.propagate.long_term_cost` on each model of an ensemble, in row order.
@@ -64,7 +66,8 @@ def ensemble_costs(policy: Policy, model: Any, reference: LinearReference, cost:
             for d in rows]
 
 
-def optimize_policy(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+def optimize_policy(policy: Policy, model: Any,
+                    reference: LinearReference | Sequence[LinearReference], cost: StageCost,
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
                     perturbations: object = None, obs_noise_var: object = None, input_weight: float = 0.0,
@@ -207,7 +210,8 @@ def available_cpus() -> int:
     return os.cpu_count() or 1
 
 
-def optimize_from_starts(starts: list[Policy], model: Any, reference: LinearReference, cost: StageCost,
+def optimize_from_starts(starts: list[Policy], model: Any,
+                         reference: LinearReference | Sequence[LinearReference], cost: StageCost,
                          mean0: object, cov0: object, H: int, *, workers: int | None = None,
                          rng: np.random.Generator | None = None, progress: bool = False,
                          **options: Any) -> list[OptimizationResult | FloatingPointError]:

@@ -203,7 +203,7 @@ def _problem(model: Any, reference: LinearReference | Sequence[LinearReference],
                    np.asarray(B_r, dtype=float), obs_var, weight, scale, gp.pair_weights)
 
 
-def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
+def _check(policy: Policy, model: Any, reference: LinearReference | Sequence[LinearReference], cost: StageCost,
            mean0: object, cov0: object, H: int) -> tuple[int, int, np.ndarray, np.ndarray, int]:
     if not isinstance(policy, POLICY_TYPES):
         raise TypeError(f"policy must be one of {[cls.__name__ for cls in POLICY_TYPES]}, got "
@@ -224,12 +224,12 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
                          f"expected D = n + m = {n_in + policy.m} (n = {n_in} states seen by the GP)")
     mean0, cov0 = np.asarray(mean0, dtype=float), np.asarray(cov0, dtype=float)
     if not isinstance(reference, LinearReference):  # one reference per start belief
-        refs = list(reference)
+        refs = list(reference) if isinstance(reference, Sequence) else []
+        if not refs or not all(isinstance(ref, LinearReference) for ref in refs):
+            raise TypeError(f"reference must be a LinearReference or a sequence of them, got {reference!r}")
         if mean0.ndim != 2 or len(refs) != mean0.shape[0]:
             raise ValueError(f"a sequence of {len(refs)} references needs as many start beliefs, mean0 [B, q]; "
                              f"got mean0 of shape {list(mean0.shape)}")
-        if not all(isinstance(ref, LinearReference) for ref in refs):
-            raise TypeError("reference must be a LinearReference or a sequence of them")
         reference = refs[0]
         if not all(np.array_equal(ref.A_f, reference.A_f) and np.array_equal(ref.S, reference.S) for ref in refs):
             raise ValueError("the references of a batch of start beliefs may differ only in their noise B_f: "
@@ -253,8 +253,8 @@ def _check(policy: Policy, model: Any, reference: LinearReference, cost: StageCo
     return n, Hr, mean0, cov0, positive_int("H", H)
 
 
-def long_term_cost(policy: Policy, model: Any, reference: LinearReference, cost: StageCost,
-                   mean0: object, cov0: object, H: int, grad: bool = False, *,
+def long_term_cost(policy: Policy, model: Any, reference: LinearReference | Sequence[LinearReference],
+                   cost: StageCost, mean0: object, cov0: object, H: int, grad: bool = False, *,
                    obs_noise_var: object = None, input_weight: float = 0.0,
                    delta_scale: object = None) -> float | tuple[float, np.ndarray]:
     r"""Expected H-step cost :math:`V = \sum_{k=1}^H E[c(x^{tr}_k)] + \rho \sum_{k=0}^{H-1} E[u_k^\top u_k]` of a

@@ -235,6 +235,8 @@ def test_one_reference_per_start_belief_is_the_mean_of_their_costs(problem):
         long_term_cost(policy, gp, [ref, fast], cost, mean, cov, 5)
     with pytest.raises(ValueError, match="needs as many start beliefs"):
         long_term_cost(policy, gp, [ref, fast, ref], cost, means, covs, 5)
+    with pytest.raises(TypeError, match="sequence of them"):
+        long_term_cost(policy, gp, [ref, "fast"], cost, means, covs, 5)
     other = LinearReference(0.5 * ref.A_f, ref.B_f, ref.S)
     with pytest.raises(ValueError, match="may differ only in their noise"):
         long_term_cost(policy, gp, [ref, other], cost, means, covs, 5)
