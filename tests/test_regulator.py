@@ -185,6 +185,13 @@ def test_training_reference_noise_scale(problem):
         SelfTuningRegulator(plant, ref, 1, train_noise=0.0)
     with pytest.raises(ValueError, match="train_noise"):
         SelfTuningRegulator(plant, ref, 1, train_noise=[1.0, -1.5])
+    walk = LinearReference([[1.0]], [[0.1]], cart_position_map(plant.n), cov0=[[0.0]], invariant_cov=None)
+    SelfTuningRegulator(plant, walk, 1, train_noise=1.5)          # no stationary law: trains from its own
+    # a pole on the unit circle and noise on the other mode: invariant, but not once the noise is scaled
+    noisy = LinearReference(np.diag([1.0, 0.5]), [[0.0], [1.0]], cart_position_map(plant.n, 2),
+                            invariant_cov=np.diag([0.5, 4 / 3]))
+    with pytest.raises(ValueError, match="unique stationary law"):
+        SelfTuningRegulator(plant, noisy, 1, train_noise=1.5)
 
 
 def test_a_mixture_of_training_reference_speeds(problem, monkeypatch):
@@ -219,13 +226,6 @@ def test_a_mixture_of_training_reference_speeds(problem, monkeypatch):
     with pytest.warns(regulator.PolicyOptimizationWarning):
         same._improve(*same.initial_belief(), np.random.default_rng(0))
     assert seen[-1] is same.model_reference
-    walk = LinearReference([[1.0]], [[0.1]], cart_position_map(plant.n), cov0=[[0.0]], invariant_cov=None)
-    SelfTuningRegulator(plant, walk, 1, train_noise=1.5)          # no stationary law: trains from its own
-    # a pole on the unit circle and noise on the other mode: invariant, but not once the noise is scaled
-    noisy = LinearReference(np.diag([1.0, 0.5]), [[0.0], [1.0]], cart_position_map(plant.n, 2),
-                            invariant_cov=np.diag([0.5, 4 / 3]))
-    with pytest.raises(ValueError, match="unique stationary law"):
-        SelfTuningRegulator(plant, noisy, 1, train_noise=1.5)
 
 
 def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
