@@ -168,11 +168,9 @@ def _total(policy: Policy, cost: StageCost, belief0: Belief, problem: Problem, H
     """``V``; a batch of start beliefs is an equally weighted mixture: the mean of the components' ``V``, each
     with its own preview noise when ``problem.B_r`` is a batch [B, q_r, p] too."""
     if belief0.mean.ndim == 2:
-        if problem.B_r.ndim == 3:
-            costs = jax.vmap(lambda b, B_r: _rollout(policy, cost, b, problem._replace(B_r=B_r), H)[0])(
-                belief0, problem.B_r)
-        else:
-            costs = jax.vmap(lambda b: _rollout(policy, cost, b, problem, H)[0])(belief0)
+        B_r_axis = 0 if problem.B_r.ndim == 3 else None
+        costs = jax.vmap(lambda b, B_r: _rollout(policy, cost, b, problem._replace(B_r=B_r), H)[0],
+                         in_axes=(0, B_r_axis))(belief0, problem.B_r)
         return jnp.sum(costs) / belief0.mean.shape[0]
     return jnp.sum(_rollout(policy, cost, belief0, problem, H)[0])
 
