@@ -61,7 +61,8 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
-               "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": 1.25})},
+               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": (1.0, 1.5)},
+                              "nested-quadratic": {"horizon": 4.5, "train_noise": 1.25}}},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -167,13 +168,16 @@ class SelfTuningRegulator:
     search on the expected cost over ``horizon`` seconds, and a 3 s rollout on the true plant; 8 iterations give
     the paper's 30 s budget on the cart-pole (3 s horizon; the double cart-pole: 5 s, quadratic policy).
 
-    Five choices make the learning reliable, each measured on the cart-pole (see the README):
+    Six choices make the learning reliable, each measured on the cart-pole (see the README):
 
     - on the cart-pole the policy is the paper's linear one clipped at ``±u_max``
       (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the form of the LQ tracker, in place of its
       sine squashing: ``u_max sin(v)`` gives less input than ``v`` wherever ``v`` is not small, and the sine
       image of the best LQ gain drops the pole on about half of the references that the clipped LQ law holds;
-
+    - by default there it is nested (``"nested-saturated"``): the cart's part of the law is clipped inside the
+      outer clip, so that after a fast reference move it cannot take the whole input from the pole, and it is
+      trained over 4.5 s on two reference speeds at once, the class's and 1.5 times faster
+      (``train_noise=(1.0, 1.5)``);
     - the random inputs come as ``initial_episodes`` short episodes, each from near upright, so the first model
       knows the regime it must control (one 6 s run of random inputs spins the pole and leaves the cart tens of
       metres away);
@@ -248,8 +252,9 @@ class SelfTuningRegulator:
         ``train_start`` law), the rollouts cycle through them, and the expected cost is the mean over the
         start beliefs, each propagated with its own filter noise.
         No effect on a noise-free filter (``B_f = 0``, the sinusoid). By default the plant's for the policy
-        (``PAPER_SETTINGS``): 1.25 for the nested policies on the cart-pole, where it makes the linear one's
-        falls after fast reference moves rarer, and 1 (the class's filter) otherwise.
+        (``PAPER_SETTINGS``): on the cart-pole ``(1.0, 1.5)`` for the nested linear policy, the class's
+        references and 1.5 times faster ones, with which it dropped no pole after fast reference moves where a
+        single factor did; 1.25 for the nested quadratic one; 1 (the class's filter) otherwise.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.

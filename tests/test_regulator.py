@@ -163,9 +163,12 @@ def test_training_reference_noise_scale(problem):
     model, and leaves their initial laws and the reference class alone."""
     plant, ref = problem
     default = SelfTuningRegulator(plant, ref, 1, progress=False)
-    assert default.policy_kind == "nested-saturated" and default.train_noise == 1.25   # the cart-pole's
+    assert default.policy_kind == "nested-saturated" and default.train_noise == (1.0, 1.5)   # the cart-pole's
     assert default.model_reference is default.train_references[0]
-    np.testing.assert_allclose(default.model_reference.B_f, 1.25 * ref.B_f)
+    np.testing.assert_allclose([r.B_f for r in default.train_references], [ref.B_f, 1.5 * ref.B_f])
+    nested_quadratic = SelfTuningRegulator(plant, ref, 1, policy="nested-quadratic", progress=False)
+    assert nested_quadratic.train_noise == 1.25 and nested_quadratic.H == default.H
+    np.testing.assert_allclose(nested_quadratic.model_reference.B_f, 1.25 * ref.B_f)
     clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False)
     assert clipped.train_noise == 1.0 and clipped.H == 20 and default.H == 30   # 3 s (the paper's) and 4.5 s
     assert SelfTuningRegulator(plant, ref, 1, horizon=3.0, progress=False).H == 20
@@ -295,7 +298,7 @@ def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_track
     np.testing.assert_allclose(start.K[0, [2, 3]], -model_lq.K[0, [2, 3]])
     np.testing.assert_array_equal(start.K[0, [0, 1, 4]], 0.0)
     nested_quadratic = SelfTuningRegulator(plant, ref, 1, policy="nested-quadratic", model_lq_R=[1e-2], progress=False)
-    assert (nested_quadratic.H, nested_quadratic.train_noise) == (nested.H, 1.25)   # the nested linear one's
+    assert nested_quadratic.H == nested.H                          # the nested linear one's 4.5 s
     nested_quadratic.model = fitted.model
     (quadratic_start,) = nested_quadratic.model_lq_policies()
     assert isinstance(quadratic_start, NestedQuadraticPolicy) and quadratic_start.inner == start.inner
