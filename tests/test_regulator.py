@@ -140,14 +140,17 @@ def test_random_inputs_come_as_short_episodes_from_near_upright(fitted):
 def test_training_law_and_start_belief(problem, fitted):
     plant, ref = problem
     assert fitted.train_start == "stationary" and fitted.state_inputs == (1, 2, 3)
-    mean, cov = fitted.initial_belief()
-    assert mean.shape == (5,) and cov[4, 4] == pytest.approx(plant.l**2)  # preview from the stationary law
+    mean, cov = fitted.initial_belief()  # one start belief per training reference speed
+    assert mean.shape == (2, 5) and cov.shape == (2, 5, 5) and len(fitted.train_references) == 2
+    np.testing.assert_allclose(cov[:, 4, 4], plant.l**2)  # preview from the stationary law
     mix = SelfTuningRegulator(plant, ref, 2, train_start="mixture", progress=False)
     mean, cov = mix.initial_belief()
-    assert mean.shape == (2, 6) and cov.shape == (2, 6, 6)
-    assert cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    assert mean.shape == (4, 6) and cov.shape == (4, 6, 6)  # rest and stationary, for each of the two speeds
+    np.testing.assert_array_equal(cov[0::2, 4, 4], 0.0)
+    np.testing.assert_allclose(cov[1::2, 4, 4], plant.l**2)
     rest = SelfTuningRegulator(plant, ref, 1, train_start="rest", state_inputs=None, progress=False)
-    assert rest.initial_belief()[1][4, 4] == 0.0 and rest.state_inputs is None
+    np.testing.assert_array_equal(rest.initial_belief()[1][:, 4, 4], 0.0)
+    assert rest.state_inputs is None
     with pytest.raises(ValueError, match="train_start must be"):
         SelfTuningRegulator(plant, ref, 1, train_start="random")
     with pytest.raises(ValueError, match="initial_episodes"):
@@ -375,11 +378,11 @@ def test_input_weight_trades_cost_for_input_energy(problem):
     mean0, cov0 = plain.initial_belief()
 
     def energy(stc):  # sum_k E[u_k^T u_k] of its policy under the plain learner's model
-        args = (stc.controller.policy, plain.model, plain.model_reference, plain.cost, mean0, cov0, plain.H)
+        args = (stc.controller.policy, plain.model, plain.train_references, plain.cost, mean0, cov0, plain.H)
         return long_term_cost(*args, input_weight=1.0) - long_term_cost(*args)
 
     assert energy(weighted) < 0.8 * energy(plain)
-    predicted = long_term_cost(weighted.controller.policy, weighted.model, weighted.model_reference,
+    predicted = long_term_cost(weighted.controller.policy, weighted.model, weighted.train_references,
                                weighted.cost, mean0, cov0, weighted.H) / weighted.H
     assert weighted.history[-1].predicted_cost == pytest.approx(predicted, rel=1e-10)
     for bad in (-0.1, np.nan, [0.1]):
