@@ -56,13 +56,12 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: out), the spread of the start state about upright (on the double cart-pole 0.1 on every state starts the
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates), and
 #: settings that hold for one policy only ("per_policy": the nested cart-pole learners, linear and quadratic,
-#: train on references that move 1.25 times faster than the class's, over a 4.5 s horizon, which made the linear
-#: one's falls after fast reference moves rarer and its cost lower at every preview length measured)
+#: train over a 4.5 s horizon on two reference speeds at once, the class's and 1.5 times faster, with which
+#: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
-               "per_policy": {"nested-saturated": {"horizon": 4.5, "train_noise": (1.0, 1.5)},
-                              "nested-quadratic": {"horizon": 4.5, "train_noise": 1.25}}},
+               "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": (1.0, 1.5)})},
     DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
 }
 
@@ -252,9 +251,9 @@ class SelfTuningRegulator:
         ``train_start`` law), the rollouts cycle through them, and the expected cost is the mean over the
         start beliefs, each propagated with its own filter noise.
         No effect on a noise-free filter (``B_f = 0``, the sinusoid). By default the plant's for the policy
-        (``PAPER_SETTINGS``): on the cart-pole ``(1.0, 1.5)`` for the nested linear policy, the class's
-        references and 1.5 times faster ones, with which it dropped no pole after fast reference moves where a
-        single factor did; 1.25 for the nested quadratic one; 1 (the class's filter) otherwise.
+        (``PAPER_SETTINGS``): on the cart-pole ``(1.0, 1.5)`` for the nested policies, the class's references
+        and 1.5 times faster ones, with which they dropped no pole after fast reference moves where a single
+        factor did; 1 (the class's filter) otherwise.
     state_inputs : "auto", None or sequence of int
         States the GP sees: ``"auto"`` leaves out a cart's position (all states for other plants), ``None``
         all states.

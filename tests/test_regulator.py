@@ -170,8 +170,8 @@ def test_training_reference_noise_scale(problem):
     assert default.model_reference is default.train_references[0]
     np.testing.assert_allclose([r.B_f for r in default.train_references], [ref.B_f, 1.5 * ref.B_f])
     nested_quadratic = SelfTuningRegulator(plant, ref, 1, policy="nested-quadratic", progress=False)
-    assert nested_quadratic.train_noise == 1.25 and nested_quadratic.H == default.H
-    np.testing.assert_allclose(nested_quadratic.model_reference.B_f, 1.25 * ref.B_f)
+    assert nested_quadratic.train_noise == (1.0, 1.5) and nested_quadratic.H == default.H
+    np.testing.assert_allclose([r.B_f for r in nested_quadratic.train_references], [ref.B_f, 1.5 * ref.B_f])
     clipped = SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False)
     assert clipped.train_noise == 1.0 and clipped.H == 20 and default.H == 30   # 3 s (the paper's) and 4.5 s
     assert SelfTuningRegulator(plant, ref, 1, horizon=3.0, progress=False).H == 20
