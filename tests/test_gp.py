@@ -360,6 +360,20 @@ def test_save_load_round_trip(tmp_path) -> None:
         assert loaded.log_marginal_likelihood == gp.log_marginal_likelihood
 
 
+def test_pickle_round_trip_keeps_float64_outside_an_x64_scope() -> None:
+    import pickle
+
+    gp = random_gp(3, 2, N=60, seed=23)
+    m, s = random_input(3, seed=24)
+    before = gp.predict_moments(m, s)                          # forms and keeps the pair weights
+    assert not jax.config.jax_enable_x64                       # JAX's default: float32 arrays
+    back = pickle.loads(pickle.dumps(gp))
+    assert {a.dtype for a in jax.tree_util.tree_leaves(back.factors)} == {np.dtype(np.float64)}
+    for a, b in zip(before, back.predict_moments(m, s)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(back.pair_weights, gp.pair_weights)
+
+
 # ------------------------------------------------------------------------------------------ dynamics
 
 

@@ -179,6 +179,19 @@ class GPModel:
         self.log_marginal_likelihood_per_output = -nlml
         self.log_marginal_likelihood = float(-nlml.sum())
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled with the factors as numpy arrays and without the pair weights (formed again on first use):
+        JAX arrays unpickled where float64 is off would come back as float32."""
+        state = dict(self.__dict__)
+        state["factors"] = jax.tree_util.tree_map(np.asarray, self.factors)
+        state["_pair_weights"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        with float64():
+            self.factors = jax.tree_util.tree_map(jnp.asarray, state["factors"])
+
     @property
     def pair_weights(self) -> jax.Array:
         """The data-only weights ``beta_a beta_b^T - delta_ab iK_a`` of the moment matching's N x N
