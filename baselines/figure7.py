@@ -71,14 +71,16 @@ XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 # ---------------------------------------------------------------------------------------------- work units
 def _evaluate_both(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int,
                    eval_seed: int) -> dict[str, Any]:
-    """Evaluation on at-rest references (seed ``eval_seed + 1``) and on stationary ones (``eval_seed + 2``)."""
+    """Evaluation on at-rest references (seed ``eval_seed + 1``) and on stationary ones (``eval_seed + 2``):
+    the mean, standard error and falls of each, and per run its cost and whether it fell."""
     table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1))
     steps = evaluate({name: controller}, plant, reference.stationary(), n_eval, T,
                      np.random.default_rng(eval_seed + 2))
     return {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
-            "costs": table.costs[0].tolist(), "stationary_mean": float(steps.mean[0]),
-            "stationary_stderr": float(steps.stderr[0]), "stationary_falls": int(steps.falls[0]),
-            "stationary_costs": steps.costs[0].tolist()}
+            "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
+            "stationary_mean": float(steps.mean[0]), "stationary_stderr": float(steps.stderr[0]),
+            "stationary_falls": int(steps.falls[0]), "stationary_costs": steps.costs[0].tolist(),
+            "stationary_fell": steps.fell[0].tolist()}
 
 
 def lq_task(Hr: int, horizon: int | None, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:

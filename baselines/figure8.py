@@ -59,7 +59,7 @@ def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: in
     table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
                      x0_std=x0_std, keep_trajectories=True)
     return {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
-            "costs": table.costs[0].tolist(),
+            "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
             "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
 
 

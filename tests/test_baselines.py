@@ -53,6 +53,8 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
     assert sorted((r["kind"], r["controller"]) for r in records) == [
         ("learned", "nested-quadratic"), ("learned", "nested-saturated"), ("lq", "LQ H=20"), ("lq", "LQ inf")]
     assert all(len(r["costs"]) == len(r["stationary_costs"]) == 2 for r in records)
+    assert all(sum(r["fell"]) == r["falls"] and sum(r["stationary_fell"]) == r["stationary_falls"] and
+               len(r["fell"]) == len(r["stationary_fell"]) == 2 for r in records)  # which runs fell, per record
     md = (tmp_path / "figure7.md").read_text()
     assert "nested-saturated median /LQ H=20" in md and "nested-quadratic falls" in md
     assert (tmp_path / "figure7.png").stat().st_size > 0
@@ -74,6 +76,7 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
         for kind, key in (("rest", "costs"), ("steps", "stationary_costs")):
             assert r[kind]["reproduces_record"] and len(r[kind]["fell"]) == 4
             np.testing.assert_array_equal(r[kind]["costs"][::2], record[key])
+            assert r[kind]["fell"][::2] == record["fell" if kind == "rest" else "stationary_fell"]
             assert r[kind]["costs"][1::2] != record[key]             # the second run of each has other noise
     table = (tmp_path / "hazard" / "hazard.md").read_text()
     assert "| 2 | LQ H=20 | - |" in table and "| 2 | nested-saturated | 1 |" in table
