@@ -148,6 +148,9 @@ class IterationRecord:
         by side count once).
     fallback : bool
         The GP fit or the policy search failed and the previous policy was kept.
+    chosen : str
+        Where the iteration's policy came from: ``"search"``, or with ``choose_by="noisy-state"`` possibly
+        ``"model-LQ R=..."``; empty at iteration 0.
     """
 
     iteration: int
@@ -157,6 +160,7 @@ class IterationRecord:
     gp_seconds: float
     policy_seconds: float
     fallback: bool = False
+    chosen: str = "search"
 
 
 class SelfTuningRegulator:
@@ -305,6 +309,14 @@ class SelfTuningRegulator:
         state and on the preview, which sets the steady-state tracking error, is left as it is.
     robust_std : float
         Relative size of those perturbations.
+    choose_by : {"objective", "noisy-state"}
+        How each iteration's policy is chosen. ``"objective"`` (default): the lowest search result on the
+        search objective. ``"noisy-state"``: the lowest expected cost when the policy sees the state through
+        the GP's noise (``u = pi(x + v, preview)``, ``v ~ N(0, diag(model.noise_var))``, as with
+        ``observation_noise="model"``), among the search results and every model-LQ design of
+        ``model_lq_R``. The search itself is unchanged; a policy whose expected cost holds only for a
+        noise-free state then loses to one that holds with the noise. Its :attr:`history` records which was
+        chosen; the predicted cost is the chosen policy's on the search objective.
     final_search : bool
         After the last rollout, refit the GP on all the data and search the policy once more (no extra
         interaction); recorded as one more :attr:`history` entry without a rollout (realised cost NaN).
@@ -356,7 +368,8 @@ class SelfTuningRegulator:
                  observation_noise: Any = "none",
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
                  robust_pairs: int = 0,
-                 robust_mode: str = "independent", robust_std: float = 0.15, final_search: bool = False,
+                 robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str = "objective",
+                 final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  search_workers: int | None = None,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -453,6 +466,9 @@ class SelfTuningRegulator:
         if robust_mode not in ("independent", "gain"):
             raise ValueError(f"robust_mode must be 'independent' or 'gain', got {robust_mode!r}")
         self.robust_mode = robust_mode
+        if choose_by not in ("objective", "noisy-state"):
+            raise ValueError(f"choose_by must be 'objective' or 'noisy-state', got {choose_by!r}")
+        self.choose_by = choose_by
         self.final_search = bool(final_search)
         self.initial_episodes = positive_int("initial_episodes", initial_episodes)
         self.initial_steps = max(1, round(initial_seconds / plant.dt))
@@ -576,29 +592,30 @@ class SelfTuningRegulator:
         lengths = np.diff(np.linspace(0, self.initial_steps, self.initial_episodes + 1).round().astype(int))
         self.rollouts = [self._rollout(random_inputs, int(T), rng, i) for i, T in enumerate(lengths)]
         realised = float(np.mean(np.concatenate([t.cost for t in self.rollouts])))
-        self.history.append(IterationRecord(0, 0, float("nan"), realised, 0.0, 0.0))
+        self.history.append(IterationRecord(0, 0, float("nan"), realised, 0.0, 0.0, chosen=""))
         self._policy = self._initial_policy(rng)
         mean0, cov0 = self.initial_belief()
         bar = tqdm(range(1, iterations + 1), desc="self-tuning", disable=not self.progress)
         for it in bar:
             n_data = sum(t.T for t in self.rollouts)
-            predicted, t_gp, result, fallback = self._model_and_policy(it, mean0, cov0, rng)
+            predicted, t_gp, result, fallback, chosen = self._model_and_policy(it, mean0, cov0, rng)
             traj = self._rollout(self.controller, self.rollout_steps, rng, it)
             self.rollouts.append(traj)
             self.history.append(IterationRecord(it, n_data, predicted, traj.average_cost, t_gp,
-                                                0.0 if result is None else result.seconds, fallback))
+                                                0.0 if result is None else result.seconds, fallback, chosen))
             bar.set_postfix(data=n_data + traj.T, predicted=f"{predicted:.3f}", realised=f"{traj.average_cost:.3f}")
         if self.final_search and iterations > 0:
             it, n_data = iterations + 1, sum(t.T for t in self.rollouts)
-            predicted, t_gp, result, fallback = self._model_and_policy(it, mean0, cov0, rng)
+            predicted, t_gp, result, fallback, chosen = self._model_and_policy(it, mean0, cov0, rng)
             self.history.append(IterationRecord(it, n_data, predicted, float("nan"), t_gp,
-                                                0.0 if result is None else result.seconds, fallback))
+                                                0.0 if result is None else result.seconds, fallback, chosen))
         self.fit_seconds = time.perf_counter() - t0
         return self
 
     def _model_and_policy(self, it: int, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator
-                          ) -> tuple[float, float, OptimizationResult | None, bool]:
-        """Fit the GP on all rollouts and search the policy: ``(predicted cost, GP s, result, fallback)``."""
+                          ) -> tuple[float, float, OptimizationResult | None, bool, str]:
+        """Fit the GP on all rollouts and search the policy: ``(predicted cost, GP s, result, fallback,
+        chosen)``."""
         fallback = False
         t_gp = time.perf_counter()
         try:
@@ -610,7 +627,7 @@ class SelfTuningRegulator:
                           GPOptimizationWarning, stacklevel=3)
             fallback = True
         t_gp = time.perf_counter() - t_gp
-        result = self._improve(mean0, cov0, rng)
+        result, chosen = self._improve(mean0, cov0, rng)
         predicted = float("nan")
         if result is None:
             fallback = True
@@ -619,7 +636,7 @@ class SelfTuningRegulator:
             if self.input_weight or self.model_ensemble:  # the GP's state cost, comparable with the realised
                 predicted = long_term_cost(self._policy, self.model, self._propagation_reference, self.cost, mean0,
                                            cov0, self.H, obs_noise_var=self.obs_noise_var) / self.H
-        return predicted, t_gp, result, fallback
+        return predicted, t_gp, result, fallback, chosen
 
     def model_lq_policies(self) -> list[Policy]:
         """LQ trackers designed on the GP model's own linearisation, one per ``model_lq_R``, as policies of the
@@ -629,6 +646,10 @@ class SelfTuningRegulator:
         :meth:`DynamicsModel.linearize` about upright: a start for the policy search that uses the data only.
         Weights whose design fails (the linearisation not stabilisable) are skipped.
         """
+        return [policy for _, policy in self._model_lq_designs()]
+
+    def _model_lq_designs(self) -> list[tuple[float, Policy]]:
+        """:meth:`model_lq_policies` with the weight ``R`` of each."""
         if self.model is None or self.model_lq_R.size == 0:
             return []
         c = self.plant.tracking_output
@@ -640,7 +661,7 @@ class SelfTuningRegulator:
                                        reference=self.reference, horizon=self.H, u_max=self.plant.u_max)
             except (ValueError, np.linalg.LinAlgError):
                 continue
-            out.append(self._from_lq(lq))
+            out.append((float(R), self._from_lq(lq)))
         return out
 
     @property
@@ -682,42 +703,58 @@ class SelfTuningRegulator:
             eps = self.robust_std * rng.standard_normal(shape)
         return np.vstack([eps, -eps])
 
-    def _improve(self, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator) -> OptimizationResult | None:
-        """Policy search from the current policy and from the best model-LQ start; the lower cost wins.
+    def _expected_cost(self, policy: Policy, mean0: np.ndarray, cov0: np.ndarray, obs_noise_var: object) -> float:
+        """Expected H-step cost of ``policy`` as the search scores it (mean over the model ensemble, with the
+        input weight), the policy seeing the state with ``obs_noise_var``; inf where the propagation fails."""
+        try:
+            return float(np.mean(ensemble_costs(policy, self.model, self._propagation_reference, self.cost, mean0,
+                                                cov0, self.H, self.delta_scales, obs_noise_var=obs_noise_var,
+                                                input_weight=self.input_weight)))
+        except FloatingPointError:
+            return np.inf
+
+    def _improve(self, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator
+                 ) -> tuple[OptimizationResult | None, str]:
+        """Policy search from the current policy and from the best model-LQ start; the lower cost wins (or,
+        with ``choose_by="noisy-state"``, the lowest noisy-state cost among the results and the model-LQ
+        designs). Returns the result and where its policy came from.
 
         The searches run side by side on ``search_workers`` threads; the result's ``seconds`` is their wall time.
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
         perturbations = self.perturbations(self._policy.params.size, rng)
-        obs_noise_var, delta_scales = self.obs_noise_var, self.delta_scales
+        obs_noise_var = self.obs_noise_var
         starts = [self._policy]
-        candidates = self.model_lq_policies()
-        if candidates:
-            values = []
-            for p in candidates:
-                try:
-                    values.append(np.mean(ensemble_costs(p, self.model, self._propagation_reference, self.cost, mean0,
-                                                         cov0, self.H, delta_scales, obs_noise_var=obs_noise_var,
-                                                         input_weight=self.input_weight)))
-                except FloatingPointError:
-                    values.append(np.inf)
-            if np.isfinite(min(values)):
-                starts.append(candidates[int(np.argmin(values))])
+        designs = self._model_lq_designs()
+        candidates = [policy for _, policy in designs]
+        values = [self._expected_cost(p, mean0, cov0, obs_noise_var) for p in candidates]
+        if candidates and np.isfinite(min(values)):
+            starts.append(candidates[int(np.argmin(values))])
         t0 = time.perf_counter()
         results = optimize_from_starts(starts, self.model, self._propagation_reference, self.cost, mean0, cov0, self.H,
                                        workers=self.search_workers, rng=rng, maxiter=self.opt_maxiter,
                                        restarts=self.opt_restarts, perturbations=perturbations,
                                        obs_noise_var=obs_noise_var, input_weight=self.input_weight,
-                                       delta_scales=delta_scales, progress=self.progress)
-        best = None
+                                       delta_scales=self.delta_scales, progress=self.progress)
+        good = []
         for result in results:
             if isinstance(result, FloatingPointError):
                 warnings.warn(f"policy search failed ({result}); keeping the last good policy",
                               PolicyOptimizationWarning, stacklevel=3)
-                continue
-            if best is None or result.value < best.value:
-                best = result
-        return None if best is None else replace(best, seconds=time.perf_counter() - t0)
+            else:
+                good.append(result)
+        if not good:
+            return None, "search"
+        best, chosen = min(good, key=lambda r: r.value), "search"
+        if self.choose_by == "noisy-state":
+            noise_var = np.asarray(self.model.noise_var, dtype=float)
+            pool = [(r.policy, r.value, "search") for r in good] + [
+                (p, v, f"model-LQ R={R:.3g}") for (R, p), v in zip(designs, values) if np.isfinite(v)]
+            scores = [self._expected_cost(p, mean0, cov0, noise_var) for p, _, _ in pool]
+            if np.isfinite(min(scores)):
+                policy, value, chosen = pool[int(np.argmin(scores))]
+                best = replace(best, policy=policy, value=value)
+        return replace(best, seconds=time.perf_counter() - t0), chosen
 
     def history_table(self) -> str:
         """The learning history as Markdown."""

@@ -47,6 +47,7 @@ def test_history_is_consistent(fitted):
     assert all(r.gp_seconds > 0 and r.policy_seconds > 0 for r in h[1:])
     assert fitted.model.gp.N == h[-1].n_data
     assert "| iteration |" in fitted.history_table()
+    assert h[0].chosen == "" and all(r.chosen == "search" for r in h[1:])   # choose_by="objective"
 
 
 def test_save_load_gives_identical_actions(fitted, tmp_path):
@@ -249,7 +250,7 @@ def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
     stc = SelfTuningRegulator(plant, ref, 2, train_noise=1.5, model_lq_R=(), progress=False)
     stc._policy = stc._initial_policy(np.random.default_rng(0))
     with pytest.warns(regulator.PolicyOptimizationWarning):
-        assert stc._improve(*stc.initial_belief(), np.random.default_rng(0)) is None
+        assert stc._improve(*stc.initial_belief(), np.random.default_rng(0)) == (None, "search")
     assert seen == [stc.model_reference] and stc.model_reference is not ref
 
 
@@ -269,6 +270,38 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     assert SelfTuningRegulator(plant, ref, 1, model_lq_R=()).model_lq_R.size == 0
     stc.model_lq_R = np.array([1e-3, 3e-3, 1e-2])
     assert len(stc.model_lq_policies()) == 3
+
+
+def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted):
+    plant, ref = problem
+    with pytest.raises(ValueError, match="choose_by"):
+        SelfTuningRegulator(plant, ref, 1, choose_by="realised")
+    R = (1e-3, 1e-2, 1e-1)
+    kwargs = dict(model_lq_R=R, opt_maxiter=3, search_workers=1, progress=False)
+    by_objective = SelfTuningRegulator(plant, ref, 1, **kwargs)
+    by_noise = SelfTuningRegulator(plant, ref, 1, choose_by="noisy-state", **kwargs)
+    for stc in (by_objective, by_noise):
+        stc.model, stc._policy = fitted.model, fitted.controller.policy
+    mean0, cov0 = by_noise.initial_belief()
+    searched, chosen = by_objective._improve(mean0, cov0, np.random.default_rng(0))
+    assert chosen == "search"
+    result, chosen = by_noise._improve(mean0, cov0, np.random.default_rng(0))
+
+    def noisy(policy):
+        return long_term_cost(policy, fitted.model, by_noise._propagation_reference, by_noise.cost, mean0, cov0,
+                              by_noise.H, obs_noise_var=fitted.model.noise_var)
+
+    designs = dict(zip([f"model-LQ R={r:.3g}" for r in R], by_noise.model_lq_policies()))
+    pool = [searched.policy, *designs.values()]                    # the same search: the same rng and starts
+    assert noisy(result.policy) == pytest.approx(min(noisy(p) for p in pool), rel=1e-12)
+    if chosen == "search":
+        np.testing.assert_array_equal(result.policy.params, searched.policy.params)
+        assert result.value == searched.value
+    else:                                                          # a design, with its own search-objective value
+        np.testing.assert_array_equal(result.policy.params, designs[chosen].params)
+        assert result.value == pytest.approx(long_term_cost(designs[chosen], fitted.model,
+                                                            by_noise._propagation_reference, by_noise.cost, mean0,
+                                                            cov0, by_noise.H), rel=1e-12)
 
 
 def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_tracker(problem, fitted, tmp_path):
