@@ -150,7 +150,7 @@ class IterationRecord:
         The GP fit or the policy search failed and the previous policy was kept.
     chosen : str
         Where the iteration's policy came from: ``"search"``, or with ``choose_by="noisy-state"`` possibly
-        ``"model-LQ R=..."``; empty at iteration 0.
+        ``"model-LQ R=..."``; empty at iteration 0 and where every search failed.
     """
 
     iteration: int
@@ -744,7 +744,7 @@ class SelfTuningRegulator:
             else:
                 good.append(result)
         if not good:
-            return None, "search"
+            return None, ""
         best, chosen = min(good, key=lambda r: r.value), "search"
         if self.choose_by == "noisy-state":
             noise_var = np.asarray(self.model.noise_var, dtype=float)

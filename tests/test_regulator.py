@@ -250,7 +250,7 @@ def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
     stc = SelfTuningRegulator(plant, ref, 2, train_noise=1.5, model_lq_R=(), progress=False)
     stc._policy = stc._initial_policy(np.random.default_rng(0))
     with pytest.warns(regulator.PolicyOptimizationWarning):
-        assert stc._improve(*stc.initial_belief(), np.random.default_rng(0)) == (None, "search")
+        assert stc._improve(*stc.initial_belief(), np.random.default_rng(0)) == (None, "")
     assert seen == [stc.model_reference] and stc.model_reference is not ref
 
 
