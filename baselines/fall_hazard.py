@@ -60,7 +60,7 @@ def hazard_task(record: dict, repeats: int) -> dict:
                              repeats=repeats)
             first = table.costs[0].reshape(-1, repeats)[:, 0]
             recorded = np.asarray(record["costs" if kind == "rest" else "stationary_costs"])
-            out[kind] = {"costs": table.costs[0].tolist(), "fell": table.fell[0].astype(int).tolist(),
+            out[kind] = {"costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
                          "fall_rates": table.fall_rates[0].tolist(),
                          "reproduces_record": bool(np.allclose(first, recorded, rtol=0, atol=1e-12))}
         out["seconds"] = time.perf_counter() - t0

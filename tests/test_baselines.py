@@ -75,6 +75,7 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
         record = next(x for x in records if x["controller"] == r["controller"])
         for kind, key in (("rest", "costs"), ("steps", "stationary_costs")):
             assert r[kind]["reproduces_record"] and len(r[kind]["fell"]) == 4
+            assert all(isinstance(f, bool) for f in r[kind]["fell"])  # the flags as the records keep them
             np.testing.assert_array_equal(r[kind]["costs"][::2], record[key])
             assert r[kind]["fell"][::2] == record["fell" if kind == "rest" else "stationary_fell"]
             assert r[kind]["costs"][1::2] != record[key]             # the second run of each has other noise
@@ -269,3 +270,35 @@ def test_output_feedback_runs_end_to_end_at_a_tiny_size_and_scores_each_pair_aga
     assert set(rank) == {str(ps) for ps in output_feedback.KF_PROCESS_STDS}
     assert rank[str(kf["process_std"])] == min(rank.values())  # no fall first, then the lowest cost
     assert "| / best LQ |" in (tmp_path / "output_feedback_cartpole.md").read_text()
+
+
+def test_other_plants_summary_ratios_skip_the_references_where_either_controller_fell(tmp_path):
+    other = import_baseline("other_plants")
+    plant, reference = other.problem(other.PLANTS["long pole"])
+    assert plant.l == 0.8 and np.isclose(reference.stationary_cov()[0, 0], 0.8**2)  # the paper's law for the plant
+    lq = {"kind": "lq", "plant": "long pole", "Hr": 2, "R": 1e-3, "mean": 0.4, "costs": [0.2, 0.2, 0.8],
+          "fell": [False, False, True], "falls": 1, "stationary_falls": 2, "stationary_costs": [0.9, 0.9, 0.1]}
+    learned = [{"kind": "learned", "plant": "long pole", "Hr": 2, "seed": s, "mean": m, "costs": c, "fell": f,
+                "falls": sum(f), "stationary_falls": 0, "fit_s": 10.0}
+               for s, m, c, f in ((0, 0.2, [0.1, 0.3, 0.2], [False, False, False]),
+                                  (1, 0.6, [0.9, 0.1, 0.8], [True, False, False]))]
+    md = other.summarise([lq, *learned], {"plants": ["long pole"], "n_eval": 3, "seconds": 3.0}, tmp_path)
+    row = next(line for line in md.splitlines() if line.startswith("| long pole |"))
+    # per seed 0.5 and 1.5 of LQ's mean; where neither fell: seed 0 median(0.5, 1.5) = 1.0, seed 1 only 0.5
+    assert "| 0.50, 1.50 | 1.00 | 1.50 | 1/6 | 0.75 | 2/3, 0/6 |" in row
+    assert (tmp_path / "other_plants.md").read_text() == md
+
+
+def test_other_plants_runs_end_to_end_at_a_tiny_size_and_resumes(tmp_path, capsys):
+    other = import_baseline("other_plants")
+    argv = ["--plants", "heavy pole", "--Hr", "1", "--seeds", "0", "--iterations", "1", "--n-eval", "2",
+            "--seconds", "3", "--jobs", "1", "--learner-options",
+            '{"horizon": 0.6, "opt_maxiter": 3, "initial_seconds": 1.5, "initial_episodes": 2}', "--out", str(tmp_path)]
+    assert other.main(argv) == 0
+    records = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert sorted(r["kind"] for r in records) == ["learned", "lq"] and {r["plant"] for r in records} == {"heavy pole"}
+    assert all(len(r["costs"]) == len(r["stationary_costs"]) == 2 and sum(r["fell"]) == r["falls"] for r in records)
+    assert "| heavy pole | 1 |" in (tmp_path / "other_plants.md").read_text()
+    assert other.main(argv + ["--resume"]) == 0
+    assert "(2 already in" in capsys.readouterr().out
+    assert (tmp_path / "records.jsonl").read_text().count("\n") == 2
