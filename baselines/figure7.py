@@ -187,6 +187,27 @@ def _key(task: dict) -> str:
     return json.dumps(task, sort_keys=True)
 
 
+def append_record(path: Path, record: dict) -> None:
+    """Append one finished task's record to ``records.jsonl`` as one JSON line."""
+    with path.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def record_line(label: str, record: dict) -> str:
+    """One finished task's progress line: its label, then its costs and falls from rest and on large steps."""
+    return (f"  {label}: cost {record['mean']:.4f}, falls {record['falls']}, large steps "
+            f"{record['stationary_mean']:.4f} ({record['stationary_falls']} falls)")
+
+
+def one_thread_workers() -> None:
+    """Set the environment that spawned local workers inherit: one BLAS thread and one XLA thread each, as the
+    sweep runs one task per core (settings already in the environment are kept)."""
+    for k, v in WORKER_ENV.items():
+        os.environ.setdefault(k, v)
+    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_ONE_THREAD).strip()
+
+
 def load_records(path: Path) -> list[dict]:
     """The records of ``records.jsonl`` (a truncated last line from an interrupted run is ignored)."""
     if not path.exists():
@@ -393,18 +414,13 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
 
     def save(i: int, record: dict) -> None:
-        with jsonl.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_record(jsonl, record)
         r = record
         extra = f" seed {r['seed']}, fit {r['fit_s']:.0f} s" if r["kind"] == "learned" else f" R {r['R']:.3g}"
-        tqdm.write(f"  Hr {r['Hr']} {r['controller']}:{extra}: cost {r['mean']:.4f}, falls {r['falls']}, "
-                   f"large steps {r['stationary_mean']:.4f} ({r['stationary_falls']} falls)")
+        tqdm.write(record_line(f"Hr {r['Hr']} {r['controller']}:{extra}", r))
 
     if args.scheduler is None and args.jobs > 1:
-        for k, v in WORKER_ENV.items():  # inherited by the spawned workers
-            os.environ.setdefault(k, v)
-        if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_ONE_THREAD).strip()
+        one_thread_workers()
     t0 = time.perf_counter()
     new = []
     if todo:

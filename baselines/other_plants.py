@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,15 +30,16 @@ import numpy as np
 from figure7 import (
     HORIZON_SECONDS,
     MAX_TASKS_PER_CHILD,
-    WORKER_ENV,
-    XLA_ONE_THREAD,
     _evaluate_both,
     _fmt,
     _key,
     _table,
+    append_record,
     learner_options,
     load_records,
+    one_thread_workers,
     policy_record,
+    record_line,
 )
 from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
@@ -190,18 +190,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(tasks)} tasks ({len(tasks) - len(todo)} already in {jsonl}) on {args.jobs} process(es)", flush=True)
 
     def save(_: int, record: dict) -> None:
-        with jsonl.open("a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_record(jsonl, record)
         r = record
         extra = f"seed {r['seed']}, fit {r['fit_s']:.0f} s" if r["kind"] == "learned" else f"LQ, R {r['R']:.3g}"
-        tqdm.write(f"  {r['plant']}, Hr {r['Hr']}, {extra}: cost {r['mean']:.4f}, falls {r['falls']}, "
-                   f"large steps {r['stationary_mean']:.4f} ({r['stationary_falls']} falls)")
+        tqdm.write(record_line(f"{r['plant']}, Hr {r['Hr']}, {extra}", r))
 
     if args.jobs > 1:
-        for k, v in WORKER_ENV.items():  # inherited by the spawned workers
-            os.environ.setdefault(k, v)
-        if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + XLA_ONE_THREAD).strip()
+        one_thread_workers()
     t0 = time.perf_counter()
     if todo:
         with make_executor(args.jobs, max_tasks_per_child=MAX_TASKS_PER_CHILD) as ex:
