@@ -147,9 +147,9 @@ def summarise(records: list[dict], args: dict, out: Path) -> str:
                          f"{b['stationary_falls']}/{len(b['stationary_costs'])}, "
                          f"{sum(r['stationary_falls'] for r in sel)}/{runs}"])
     fits = np.array([r["fit_s"] for r in records if r["kind"] == "learned"])
+    learner = "The learner with the options below" if args.get("learner_options") else "The default learner"
     md = "\n".join([
-        f"## The default learner on other cart-poles: {args.get('n_eval')} references of {args.get('seconds')} s "
-        "from rest", "",
+        f"## {learner} on other cart-poles: {args.get('n_eval')} references of {args.get('seconds')} s from rest", "",
         f"Plants: {json.dumps({p: PLANTS[p] for p in args.get('plants', [])})} (CartPole keywords); seeds "
         f"{args.get('seeds')}, {args.get('iterations')} iterations, learner options "
         f"{json.dumps(args.get('learner_options') or {})}. Ratios are of mean costs to the plant's best LQ H=20.",
@@ -177,8 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="skip the tasks already in OUT/records.jsonl")
     ap.add_argument("--out", type=Path, default=Path("results/other_plants"))
     args = ap.parse_args(argv)
-    if min(args.Hr) < 1 or args.n_eval < 1 or args.seconds <= 0 or args.iterations < 0 or args.jobs < 1:
-        ap.error("need Hr >= 1, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
+    if min(args.Hr) < 1 or min(args.seeds) < 0 or args.n_eval < 1 or args.seconds <= 0 or args.iterations < 0 \
+            or args.jobs < 1:
+        ap.error("need Hr >= 1, seeds >= 0, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
     options = learner_options(ap, args.learner_options, ("progress", "search_workers"))
     args.out.mkdir(parents=True, exist_ok=True)
     jsonl = args.out / "records.jsonl"

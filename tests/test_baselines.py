@@ -287,6 +287,11 @@ def test_other_plants_summary_ratios_skip_the_references_where_either_controller
     # per seed 0.5 and 1.5 of LQ's mean; where neither fell: seed 0 median(0.5, 1.5) = 1.0, seed 1 only 0.5
     assert "| 0.50, 1.50 | 1.00 | 1.50 | 1/6 | 0.75 | 2/3, 0/6 |" in row
     assert (tmp_path / "other_plants.md").read_text() == md
+    assert md.startswith("## The default learner on other cart-poles")
+    other_args = {"plants": ["long pole"], "n_eval": 3, "seconds": 3.0, "learner_options": {"horizon": 3.0}}
+    assert other.summarise([lq, *learned], other_args, tmp_path).startswith("## The learner with the options below")
+    with pytest.raises(SystemExit):
+        other.main(["--seeds", "-1", "--out", str(tmp_path)])
 
 
 def test_other_plants_runs_end_to_end_at_a_tiny_size_and_resumes(tmp_path, capsys):
