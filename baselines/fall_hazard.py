@@ -7,7 +7,8 @@ records' weights, and the learned ones, rebuilt from the policies in the records
 ``--repeats`` times on each reference, from the same start, the first time with the Figure 7 noise (so it
 reproduces the record, which the script checks) and then with independent noise
 (:func:`gptrack_ctrl.simulate.evaluate` with ``repeats``). Both kinds of Figure 7 reference are run: from rest
-and with large initial steps. A fall is ``|theta| > pi/2``.
+and with large initial steps. A fall is ``|theta| > pi/2``. The records of a ``baselines/other_plants.py`` run
+(cart-poles one setting away from the paper's) are read the same way, each tracker on its own plant.
 
 Outputs in ``--out`` (default ``FIGURE7/hazard``): ``hazard.jsonl`` (one record per tracker: every rollout's
 cost and fall), ``hazard.md`` (per Hr: the LQ tracker and each learned policy over its seeds, with the falls,
@@ -16,6 +17,7 @@ of each reference).
 
     python baselines/fall_hazard.py --figure7 results/figure7_policies --repeats 10 --jobs 2
     python baselines/fall_hazard.py --figure7 results/figure7_policies --Hr 3 6 --repeats 50
+    python baselines/fall_hazard.py --figure7 results/other_plants --jobs 2          # an other_plants.py run
 """
 
 from __future__ import annotations
@@ -26,8 +28,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from figure7 import LQ_NAMES, learned_controller, load_records
+from figure7 import HORIZON_SECONDS, LQ_NAMES, learned_controller, load_records
 from matplotlib.ticker import MaxNLocator
+from other_plants import PLANTS, problem
 from threadpoolctl import threadpool_limits
 
 from gptrack_ctrl.cli import paper_problem
@@ -40,11 +43,25 @@ from gptrack_ctrl.sweep import make_executor, run_tasks
 KINDS = {"rest": 1, "steps": 2}
 
 
+def tracker_record(record: dict) -> dict:
+    """A ``figure7.py`` record as it is; an ``other_plants.py`` one with the keys a Figure 7 record has, the
+    tracker's name (``controller``) and, for LQ, its horizon in steps."""
+    if "plant" not in record:
+        return record
+    name = LQ_NAMES[0] if record["kind"] == "lq" else record["policy_kind"]
+    horizon = round(HORIZON_SECONDS / problem(PLANTS[record["plant"]])[0].dt)
+    return {"controller": name, **({"horizon": horizon} if record["kind"] == "lq" else {}), **record}
+
+
 def hazard_task(record: dict, repeats: int) -> dict:
-    """Run one Figure 7 tracker ``repeats`` times on every evaluation reference of both kinds."""
+    """Run one Figure 7 tracker (or an other-plants one, its record through :func:`tracker_record`) ``repeats``
+    times on every evaluation reference of both kinds."""
     with threadpool_limits(1):
         t0 = time.perf_counter()
-        plant, reference, _ = paper_problem("cartpole")
+        if "plant" in record:
+            plant, reference = problem(PLANTS[record["plant"]])
+        else:
+            plant, reference, _ = paper_problem("cartpole")
         kw = record["task"]["kwargs"]
         T = round(kw["seconds"] / plant.dt)
         if record["kind"] == "lq":
@@ -53,7 +70,8 @@ def hazard_task(record: dict, repeats: int) -> dict:
                                      reference=reference, horizon=record["horizon"], u_max=plant.u_max)
         else:
             ctrl = learned_controller(record)
-        out = {"Hr": record["Hr"], "controller": record["controller"], "seed": record.get("seed"), "repeats": repeats}
+        out = {"plant": record.get("plant"), "Hr": record["Hr"], "controller": record["controller"],
+               "seed": record.get("seed"), "repeats": repeats}
         for kind, offset in KINDS.items():
             ref = reference if kind == "rest" else reference.stationary()
             table = evaluate({"c": ctrl}, plant, ref, kw["n_eval"], T, np.random.default_rng(kw["eval_seed"] + offset),
@@ -78,20 +96,32 @@ def _controllers(results: list[dict]) -> list[str]:
     return [n for n in LQ_NAMES if n in found] + sorted(found - set(LQ_NAMES))
 
 
+def _cases(results: list[dict]) -> list[tuple[str | None, int]]:
+    """The (plant, Hr) pairs in table order: plants as they first appear (``None``: Figure 7's), Hr ascending."""
+    plants = list(dict.fromkeys(r.get("plant") for r in results))
+    return sorted({(r.get("plant"), r["Hr"]) for r in results}, key=lambda c: (plants.index(c[0]), c[1]))
+
+
+def _in_case(r: dict, case: tuple[str | None, int]) -> bool:
+    return (r.get("plant"), r["Hr"]) == case
+
+
 def summary(results: list[dict]) -> str:
-    """Markdown: per Hr, the LQ tracker and each learned policy (pooled over its seeds), both kinds of reference."""
+    """Markdown: per (plant and) Hr, the LQ tracker and each learned policy (pooled over its seeds), both kinds
+    of reference."""
     repeats = results[0]["repeats"]
+    plants = any(r.get("plant") is not None for r in results)
+    head = ["plant"] * plants + ["Hr", "controller", "seeds", "from rest: falls", "references with a fall",
+                                 "worst reference", "mean cost", "large steps: falls", "references with a fall",
+                                 "worst reference", "mean cost"]
     lines = [f"Each reference run {repeats} times (the Figure 7 noise first, then independent noise); falls are out "
              "of all runs, pooled over the seeds for a learned policy; the worst reference is its fall rate "
-             "(no., counted from 0).", "",
-             "| Hr | controller | seeds | from rest: falls | references with a fall | worst reference | mean cost | "
-             "large steps: falls | references with a fall | worst reference | mean cost |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for Hr in sorted({r["Hr"] for r in results}):
-        for name in _controllers([r for r in results if r["Hr"] == Hr]):
-            group = [r for r in results if r["Hr"] == Hr and r["controller"] == name]
+             "(no., counted from 0).", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for case in _cases(results):
+        for name in _controllers([r for r in results if _in_case(r, case)]):
+            group = [r for r in results if _in_case(r, case) and r["controller"] == name]
             seeds = ", ".join(str(r["seed"]) for r in group) if group[0]["seed"] is not None else "-"
-            row = [str(Hr), name, seeds]
+            row = [str(case[0])] * plants + [str(case[1]), name, seeds]
             for kind in KINDS:
                 fell = [r[kind]["fell"] for r in group]
                 rates = _rates(group, kind)
@@ -105,22 +135,25 @@ def summary(results: list[dict]) -> str:
 
 
 def plot(results: list[dict], path: Path) -> Path:
-    """Fall rate per reference, one panel per Hr and kind of reference: LQ beside each learned policy (seeds
-    pooled)."""
+    """Fall rate per reference, one panel per (plant and) Hr and kind of reference: LQ beside each learned
+    policy (seeds pooled)."""
     plt = _pyplot()
-    repeats, Hrs = results[0]["repeats"], sorted({r["Hr"] for r in results})
+    repeats, cases = results[0]["repeats"], _cases(results)
     names = _controllers(results)
-    fig, axes = plt.subplots(len(KINDS), len(Hrs), figsize=(2.6 * len(Hrs) + 1, 5.5), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(len(KINDS), len(cases), figsize=(2.6 * len(cases) + 1, 5.5), sharey=True,
+                             squeeze=False)
     width = 0.8 / len(names)
-    for col, Hr in enumerate(Hrs):
+    for col, case in enumerate(cases):
         for row, kind in enumerate(KINDS):
             ax = axes[row, col]
             for j, name in enumerate(names):
-                group = [r for r in results if r["Hr"] == Hr and r["controller"] == name]
+                group = [r for r in results if _in_case(r, case) and r["controller"] == name]
                 if group:
                     rates = _rates(group, kind)
                     ax.bar(np.arange(rates.size) + (j - (len(names) - 1) / 2) * width, rates, width, label=name)
-            ax.set_title(f"Hr = {Hr}, {'from rest' if kind == 'rest' else 'large steps'}", fontsize="small")
+            where = f"{case[0]}, " if case[0] is not None else ""
+            ax.set_title(f"{where}Hr = {case[1]}, {'from rest' if kind == 'rest' else 'large steps'}",
+                         fontsize="small")
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.grid(alpha=0.3, axis="y")
         axes[-1, col].set_xlabel("reference no.", fontsize="small")
@@ -134,7 +167,8 @@ def plot(results: list[dict], path: Path) -> Path:
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--figure7", required=True, help="output folder of a baselines/figure7.py run (its records.jsonl)")
+    ap.add_argument("--figure7", required=True,
+                    help="output folder of a baselines/figure7.py or other_plants.py run (its records.jsonl)")
     ap.add_argument("--repeats", type=int, default=10, help="runs per reference (10)")
     ap.add_argument("--Hr", type=int, nargs="+", default=None, help="preview horizons (all in the records)")
     ap.add_argument("--policies", nargs="*", default=None, help="learned policies (all in the records)")
@@ -148,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.jobs < 1:
         ap.error("need repeats >= 1 and jobs >= 1")
-    records = [r for r in load_records(Path(args.figure7) / "records.jsonl") if r["kind"] in ("lq", "learned")]
+    records = [tracker_record(r) for r in load_records(Path(args.figure7) / "records.jsonl")
+               if r["kind"] in ("lq", "learned")]
     records = [r for r in records if (args.Hr is None or r["Hr"] in args.Hr)
                and (r["kind"] == "lq" and r["controller"] == LQ_NAMES[0]
                     or r["kind"] == "learned" and (args.policies is None or r["controller"] in args.policies))]
@@ -163,9 +198,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     with make_executor(args.jobs) as ex:
         results = run_tasks(hazard_task, tasks, ex, desc="fall hazard")
-    if stale := [f"Hr {r['Hr']} {r['controller']} seed {r['seed']}" for r in results
+    if stale := [f"{r['plant'] + ' ' if r['plant'] else ''}Hr {r['Hr']} {r['controller']} seed {r['seed']}"
+                 for r in results
                  if not all(r[kind]["reproduces_record"] for kind in KINDS)]:
-        print(f"warning: the first runs do not reproduce the Figure 7 records for {', '.join(stale)}", flush=True)
+        print(f"warning: the first runs do not reproduce the records for {', '.join(stale)}", flush=True)
     (out / "hazard.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
     text = summary(results)
     (out / "hazard.md").write_text(text + "\n")

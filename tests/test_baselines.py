@@ -307,3 +307,16 @@ def test_other_plants_runs_end_to_end_at_a_tiny_size_and_resumes(tmp_path, capsy
     assert other.main(argv + ["--resume"]) == 0
     assert "(2 already in" in capsys.readouterr().out
     assert (tmp_path / "records.jsonl").read_text().count("\n") == 2
+    # fall_hazard.py reruns each tracker on its own plant: the first runs reproduce the records
+    fall_hazard = import_baseline("fall_hazard")
+    assert fall_hazard.main(["--figure7", str(tmp_path), "--repeats", "2", "--jobs", "1"]) == 0
+    assert "warning" not in capsys.readouterr().out
+    results = [json.loads(line) for line in (tmp_path / "hazard" / "hazard.jsonl").read_text().splitlines()]
+    assert sorted((r["plant"], r["controller"]) for r in results) == [("heavy pole", "LQ H=20"),
+                                                                       ("heavy pole", "nested-saturated")]
+    for r in results:
+        record = next(x for x in records if x["kind"] == ("lq" if r["controller"] == "LQ H=20" else "learned"))
+        assert r["rest"]["reproduces_record"] and r["steps"]["reproduces_record"]
+        np.testing.assert_array_equal(r["rest"]["costs"][::2], record["costs"])
+    table = (tmp_path / "hazard" / "hazard.md").read_text()
+    assert "| heavy pole | 1 | LQ H=20 | - |" in table and "| heavy pole | 1 | nested-saturated | 0 |" in table
