@@ -11,7 +11,7 @@ and with large initial steps. A fall is ``|theta| > pi/2``. The records of a ``b
 (cart-poles one setting away from the paper's) are read the same way, each tracker on its own plant.
 
 Outputs in ``--out`` (default ``FIGURE7/hazard``): ``hazard.jsonl`` (one record per tracker: every rollout's
-cost and fall), ``hazard.md`` (per Hr: the LQ tracker and each learned policy over its seeds, with the falls,
+cost and fall), ``hazard.md`` (per plant and Hr: the LQ tracker and each learned policy over its seeds, with the falls,
 the references on which any run fell and the worst reference's fall rate) and ``hazard.png`` (the fall rate
 of each reference).
 
