@@ -119,7 +119,8 @@ def summary(results: list[dict]) -> str:
              "(no., counted from 0).", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for case in _cases(results):
         for name in _controllers([r for r in results if _in_case(r, case)]):
-            group = [r for r in results if _in_case(r, case) and r["controller"] == name]
+            group = sorted((r for r in results if _in_case(r, case) and r["controller"] == name),
+                           key=lambda r: -1 if r["seed"] is None else r["seed"])
             seeds = ", ".join(str(r["seed"]) for r in group) if group[0]["seed"] is not None else "-"
             row = [str(case[0])] * plants + [str(case[1]), name, seeds]
             for kind in KINDS:

@@ -294,6 +294,25 @@ def test_other_plants_summary_ratios_skip_the_references_where_either_controller
         other.main(["--seeds", "-1", "--out", str(tmp_path)])
 
 
+def test_fall_hazard_summary_is_per_plant_and_hr_with_each_policys_seeds_in_order():
+    fall_hazard = import_baseline("fall_hazard")
+
+    def result(plant, Hr, controller, seed, falls):  # 2 references x 2 runs, the falls on the first reference
+        fell = [i < falls for i in range(4)]
+        kind = {"costs": [0.1] * 4, "fell": fell, "fall_rates": [np.mean(fell[:2]), np.mean(fell[2:])]}
+        return {"plant": plant, "Hr": Hr, "controller": controller, "seed": seed, "repeats": 2, "rest": kind,
+                "steps": kind}
+
+    results = [result("short pole", 7, "nested-saturated", 2, 2), result("heavy pole", 1, "nested-saturated", 2, 2),
+               result("heavy pole", 1, "LQ H=20", None, 0), result("heavy pole", 1, "nested-saturated", 0, 0),
+               result("heavy pole", 1, "nested-saturated", 1, 1)]
+    rows = [line for line in fall_hazard.summary(results).splitlines() if line.startswith("| ") and "pole" in line]
+    assert [row.split(" | ")[:4] for row in rows] == [["| short pole", "7", "nested-saturated", "2"],
+                                                      ["| heavy pole", "1", "LQ H=20", "-"],
+                                                      ["| heavy pole", "1", "nested-saturated", "0, 1, 2"]]
+    assert " | 3/12 (0 + 1 + 2) | 1 | 0.50 (no. 0) | " in rows[2]  # the rate pooled over the seeds
+
+
 def test_other_plants_runs_end_to_end_at_a_tiny_size_and_resumes(tmp_path, capsys):
     other = import_baseline("other_plants")
     argv = ["--plants", "heavy pole", "--Hr", "1", "--seeds", "0", "--iterations", "1", "--n-eval", "2",
