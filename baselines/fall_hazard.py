@@ -33,7 +33,6 @@ from matplotlib.ticker import MaxNLocator
 from other_plants import PLANTS, problem
 from threadpoolctl import threadpool_limits
 
-from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.lq import design_lq_tracker
 from gptrack_ctrl.plots import _pyplot, save_figure
 from gptrack_ctrl.simulate import evaluate
@@ -44,13 +43,11 @@ KINDS = {"rest": 1, "steps": 2}
 
 
 def tracker_record(record: dict) -> dict:
-    """A ``figure7.py`` record as it is; an ``other_plants.py`` one with the keys a Figure 7 record has, the
-    tracker's name (``controller``) and, for LQ, its horizon in steps."""
+    """A ``figure7.py`` record as it is; an ``other_plants.py`` one with the tracker's name (``controller``),
+    as a Figure 7 record has it."""
     if "plant" not in record:
         return record
-    name = LQ_NAMES[0] if record["kind"] == "lq" else record["policy_kind"]
-    horizon = round(HORIZON_SECONDS / problem(PLANTS[record["plant"]])[0].dt)
-    return {"controller": name, **({"horizon": horizon} if record["kind"] == "lq" else {}), **record}
+    return {"controller": LQ_NAMES[0] if record["kind"] == "lq" else record["policy_kind"], **record}
 
 
 def hazard_task(record: dict, repeats: int) -> dict:
@@ -58,16 +55,14 @@ def hazard_task(record: dict, repeats: int) -> dict:
     times on every evaluation reference of both kinds."""
     with threadpool_limits(1):
         t0 = time.perf_counter()
-        if "plant" in record:
-            plant, reference = problem(PLANTS[record["plant"]])
-        else:
-            plant, reference, _ = paper_problem("cartpole")
+        plant, reference = problem(PLANTS[record.get("plant", "paper")])  # a Figure 7 record: the paper's
         kw = record["task"]["kwargs"]
         T = round(kw["seconds"] / plant.dt)
         if record["kind"] == "lq":
             c = plant.tracking_output
+            horizon = record.get("horizon", round(HORIZON_SECONDS / plant.dt))  # other_plants.py: not recorded
             ctrl = design_lq_tracker(plant.linearize(), record["Hr"], Q=np.outer(c, c), R=record["R"],
-                                     reference=reference, horizon=record["horizon"], u_max=plant.u_max)
+                                     reference=reference, horizon=horizon, u_max=plant.u_max)
         else:
             ctrl = learned_controller(record)
         out = {"plant": record.get("plant"), "Hr": record["Hr"], "controller": record["controller"],
