@@ -317,6 +317,12 @@ class SelfTuningRegulator:
         ``model_lq_R``. The search itself is unchanged; a policy whose expected cost holds only for a
         noise-free state then loses to one that holds with the noise. Its :attr:`history` records which was
         chosen; the predicted cost is the chosen policy's on the search objective.
+    policy_search : bool
+        ``False``: no gradient search; each iteration's policy is the best of the model-LQ designs of
+        ``model_lq_R`` by ``choose_by``'s criterion (the expected cost, or the noisy-state cost), so the learned
+        tracker is the LQ law designed on the GP model's own linearisation, its input weight chosen by the
+        model. It needs ``model_lq_R`` and a clipped policy, which holds the LQ law itself. Then the GP can
+        take more data than a search at that size could afford. ``True`` (default): the search as above.
     final_search : bool
         After the last rollout, refit the GP on all the data and search the policy once more (no extra
         interaction); recorded as one more :attr:`history` entry without a rollout (realised cost NaN).
@@ -369,7 +375,7 @@ class SelfTuningRegulator:
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
                  robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str = "objective",
-                 final_search: bool = False,
+                 policy_search: bool = True, final_search: bool = False,
                  gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
                  search_workers: int | None = None,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
@@ -469,6 +475,11 @@ class SelfTuningRegulator:
         if choose_by not in ("objective", "noisy-state"):
             raise ValueError(f"choose_by must be 'objective' or 'noisy-state', got {choose_by!r}")
         self.choose_by = choose_by
+        self.policy_search = bool(policy_search)
+        if not self.policy_search and (not self.model_lq_R.size or policy not in _CLIPPED):
+            raise ValueError("policy_search=False chooses among the model-LQ designs: it needs model_lq_R and a "
+                             f"clipped policy (one of {sorted(_CLIPPED)}), got model_lq_R={model_lq_R!r}, "
+                             f"policy={policy!r}")
         self.final_search = bool(final_search)
         self.initial_episodes = positive_int("initial_episodes", initial_episodes)
         self.initial_steps = max(1, round(initial_seconds / plant.dt))
@@ -717,20 +728,24 @@ class SelfTuningRegulator:
                  ) -> tuple[OptimizationResult | None, str]:
         """Policy search from the current policy and from the best model-LQ start; the lower cost wins (or,
         with ``choose_by="noisy-state"``, the lowest noisy-state cost among the results and the model-LQ
-        designs). Returns the result and where its policy came from.
+        designs; with ``policy_search=False`` only the designs, :meth:`_choose_design`). Returns the result and where
+        its policy came from.
 
-        The searches run side by side on ``search_workers`` threads; the result's ``seconds`` is their wall time.
+        The searches run side by side on ``search_workers`` threads; the result's ``seconds`` is the wall time of
+        the scoring and the searches.
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
-        perturbations = self.perturbations(self._policy.params.size, rng)
         obs_noise_var = self.obs_noise_var
-        starts = [self._policy]
         designs = self._model_lq_designs()
         candidates = [policy for _, policy in designs]
+        t0 = time.perf_counter()
         values = [self._expected_cost(p, mean0, cov0, obs_noise_var) for p in candidates]
+        if not self.policy_search:
+            return self._choose_design(designs, values, mean0, cov0, t0)
+        perturbations = self.perturbations(self._policy.params.size, rng)
+        starts = [self._policy]
         if candidates and np.isfinite(min(values)):
             starts.append(candidates[int(np.argmin(values))])
-        t0 = time.perf_counter()
         results = optimize_from_starts(starts, self.model, self._propagation_reference, self.cost, mean0, cov0, self.H,
                                        workers=self.search_workers, rng=rng, maxiter=self.opt_maxiter,
                                        restarts=self.opt_restarts, perturbations=perturbations,
@@ -755,6 +770,21 @@ class SelfTuningRegulator:
                 policy, value, chosen = pool[int(np.argmin(scores))]
                 best = replace(best, policy=policy, value=value)
         return replace(best, seconds=time.perf_counter() - t0), chosen
+
+    def _choose_design(self, designs: list[tuple[float, Policy]], values: list[float], mean0: np.ndarray,
+                       cov0: np.ndarray, t0: float) -> tuple[OptimizationResult | None, str]:
+        """Without the search: the model-LQ design with the lowest expected cost (``choose_by="objective"``) or
+        noisy-state cost; ``None`` when no design could be made or scored."""
+        scores = values
+        if self.choose_by == "noisy-state":
+            noise_var = np.asarray(self.model.noise_var, dtype=float)
+            scores = [self._expected_cost(p, mean0, cov0, noise_var) if np.isfinite(v) else np.inf
+                      for (_, p), v in zip(designs, values)]
+        if not designs or not np.isfinite(min(scores)):
+            return None, ""
+        k = int(np.argmin(scores))
+        (R, policy), value = designs[k], values[k]
+        return OptimizationResult(policy, value, value, seconds=time.perf_counter() - t0), f"model-LQ R={R:.3g}"
 
     def history_table(self) -> str:
         """The learning history as Markdown."""

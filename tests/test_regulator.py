@@ -304,6 +304,40 @@ def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted):
                                                             cov0, by_noise.H), rel=1e-12)
 
 
+def test_without_the_search_the_policy_is_the_best_model_lq_design(problem, fitted):
+    plant, ref = problem
+    for bad in (dict(model_lq_R=()), dict(policy="linear", model_lq_R=[1e-2])):
+        with pytest.raises(ValueError, match="policy_search=False"):
+            SelfTuningRegulator(plant, ref, 1, policy_search=False, **bad)
+    R = (1e-3, 1e-2, 1e-1)
+    stc = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=R, choose_by="noisy-state",
+                              policy_search=False, progress=False)
+    stc.model = fitted.model
+    mean0, cov0 = stc.initial_belief()
+    result, chosen = stc._improve(mean0, cov0, np.random.default_rng(0))
+    designs = stc.model_lq_policies()
+
+    def cost(policy, noise_var=None):
+        return long_term_cost(policy, fitted.model, stc._propagation_reference, stc.cost, mean0, cov0, stc.H,
+                              obs_noise_var=noise_var)
+
+    noisy = [cost(p, fitted.model.noise_var) for p in designs]
+    k = int(np.argmin(noisy))
+    assert chosen == f"model-LQ R={R[k]:.3g}"
+    np.testing.assert_array_equal(result.policy.params, designs[k].params)
+    assert result.value == pytest.approx(cost(designs[k]), rel=1e-12)      # the search objective's value
+    by_objective = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=R, policy_search=False,
+                                       progress=False)
+    by_objective.model = fitted.model
+    result, chosen = by_objective._improve(mean0, cov0, np.random.default_rng(0))
+    assert chosen == f"model-LQ R={R[int(np.argmin([cost(p) for p in designs]))]:.3g}"
+    fit = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=R, policy_search=False,
+                              progress=False).fit(iterations=2, rng=0)
+    assert all(r.chosen.startswith("model-LQ R=") for r in fit.history[1:])
+    table = evaluate({"learned": fit.controller}, plant, ref, 5, 100, np.random.default_rng(10))
+    assert table.falls[0] == 0
+
+
 def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_tracker(problem, fitted, tmp_path):
     plant, ref = problem
     assert isinstance(fitted.controller.policy, NestedSaturatedPolicy)
