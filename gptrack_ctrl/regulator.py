@@ -328,6 +328,11 @@ class SelfTuningRegulator:
         interaction); recorded as one more :attr:`history` entry without a rollout (realised cost NaN).
     gp_restarts, opt_maxiter, opt_restarts : int
         GP training restarts, L-BFGS-B iterations and restarts of the policy search.
+    gp_warm_start : bool
+        Start each iteration's GP training from the previous model's hyperparameters (the ``gp_restarts``
+        extra starts then perturb those) instead of pilco's start from the data. With a few rollouts more data
+        the optimum moves little, so with ``gp_restarts=0`` the training takes a fraction of the time at large
+        ``N``. ``False`` (default): every model is trained afresh.
     search_workers : int, optional
         Threads for the policy searches of one iteration (one from the current policy, one from the model-LQ
         start), which run side by side: ``None`` (default) one per search up to the CPUs available, ``1`` one
@@ -376,7 +381,7 @@ class SelfTuningRegulator:
                  robust_pairs: int = 0,
                  robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str = "objective",
                  policy_search: bool = True, final_search: bool = False,
-                 gp_restarts: int = 1, opt_maxiter: int = 100, opt_restarts: int = 0,
+                 gp_restarts: int = 1, gp_warm_start: bool = False, opt_maxiter: int = 100, opt_restarts: int = 0,
                  search_workers: int | None = None,
                  sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
                  progress: bool = True) -> None:
@@ -489,6 +494,7 @@ class SelfTuningRegulator:
         self.rollout_steps = max(1, round(rollout_seconds / plant.dt))
         self.x0_std = float(x0_std)
         self.gp_restarts = positive_int("gp_restarts", gp_restarts, minimum=0)
+        self.gp_warm_start = bool(gp_warm_start)
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
         self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
@@ -571,7 +577,9 @@ class SelfTuningRegulator:
         inputs = [t.u for t in self.rollouts]
         n_pairs = sum(len(u) for u in inputs)
         sparse = self.sparse_above is not None and n_pairs > self.sparse_above
-        return DynamicsModel.fit(states, inputs, restarts=self.gp_restarts, rng=rng, state_inputs=self.state_inputs,
+        init = self.model if self.gp_warm_start else None
+        return DynamicsModel.fit(states, inputs, restarts=self.gp_restarts, rng=rng, init=init,
+                                 state_inputs=self.state_inputs,
                                  inducing=self.n_inducing if sparse else None,
                                  optimize_inducing=self.optimize_inducing and sparse)
 
@@ -597,7 +605,7 @@ class SelfTuningRegulator:
         """
         iterations = positive_int("iterations", iterations, minimum=0)
         rng = as_rng("rng", rng)
-        self.history, self.rollouts = [], []
+        self.history, self.rollouts, self.model = [], [], None
         random_inputs = _RandomInputs(self.plant, rng)
         t0 = time.perf_counter()
         lengths = np.diff(np.linspace(0, self.initial_steps, self.initial_episodes + 1).round().astype(int))

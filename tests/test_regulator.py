@@ -338,6 +338,28 @@ def test_without_the_search_the_policy_is_the_best_model_lq_design(problem, fitt
     assert table.falls[0] == 0
 
 
+def test_gp_warm_start_trains_each_model_from_the_previous_one(problem, monkeypatch):
+    import gptrack_ctrl.regulator as regulator
+
+    plant, ref = problem
+    inits, models = [], []
+    train = regulator.DynamicsModel.fit
+
+    def spy(*args, init=None, **kwargs):
+        inits.append(init)
+        models.append(train(*args, init=init, **kwargs))
+        return models[-1]
+
+    monkeypatch.setattr(regulator.DynamicsModel, "fit", spy)
+    stc = SelfTuningRegulator(plant, ref, 1, policy="saturated", model_lq_R=[1e-2], policy_search=False,
+                              gp_warm_start=True, gp_restarts=0, progress=False)
+    params = [stc.fit(iterations=3, rng=0).controller.policy.params for _ in range(2)]  # a second fit starts afresh
+    assert inits[0] is None and inits[3] is None
+    assert inits[1] is models[0] and inits[2] is models[1] and inits[4] is models[3]
+    np.testing.assert_array_equal(models[2].gp.lengthscales, models[5].gp.lengthscales)
+    np.testing.assert_array_equal(params[0], params[1])
+
+
 def test_default_cartpole_policy_is_the_nested_law_split_from_the_model_lq_tracker(problem, fitted, tmp_path):
     plant, ref = problem
     assert isinstance(fitted.controller.policy, NestedSaturatedPolicy)
