@@ -1,8 +1,9 @@
-"""Paper Figure 8: the double cart-pole tracks a sinusoid, learned quadratic policy beside the best LQ tracker.
+"""Paper Figure 8: the double cart-pole tracks a sinusoid, the learned tracker beside the best LQ tracker.
 
 Protocol: ``DoubleCartPole()`` (dt = 0.05 s, u_max = 10 N); reference ``r(t) = A sin(0.8 t)`` with
 ``A ~ N(0, l^2)`` moving the cart, previewed as ``[position, rate]`` (p = 2, Hr = 1); the learned tracker is
-``SelfTuningRegulator(DoubleCartPole(), reference, 1)`` fitted with only a seed (its defaults for this plant);
+``SelfTuningRegulator(DoubleCartPole(), reference, 1)`` fitted with only a seed (its defaults for this plant: the
+clipped quadratic policy holding the LQ law designed on the GP model, 60 s of interaction);
 the baseline is the best-R receding-horizon LQ tracker (horizon 5 s = 100 steps, R swept on the true plant).
 Every controller runs on the same ``--n-eval`` references of ``--seconds`` s; a fall is
 ``|theta1| > pi/2`` or ``|theta2| > pi/2``. The evaluation start is ``x0 ~ N(0, x0_std^2 I)`` (``--x0-std``).
@@ -12,7 +13,8 @@ Each (policy, seed) fit is one task of :mod:`gptrack_ctrl.sweep` (``--jobs`` loc
 tip distance against time for the reference, LQ and learned; the learning histories). Beside them, LQ trackers
 for every R of the sweep designed on the plant's linearisation and on each fit's GP model (data only).
 
-    python baselines/figure8.py                                   # quadratic, seeds 0 1 2, the full protocol
+    python baselines/figure8.py                                   # the default learner, seeds 0 1 2, full protocol
+    python baselines/figure8.py --policies quadratic --seeds 0    # the paper's sine quadratic policy, searched
     python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
     python baselines/figure8.py --policies --nmpc                 # NMPC (best LQ R, LQ terminal cost) beside LQ
     python baselines/figure8.py --replot                          # redraw from OUT/figure8.json
@@ -194,8 +196,9 @@ def plot(records: list[dict], path: Path) -> Path:
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policies", nargs="*", default=["quadratic"], choices=POLICIES,
-                    help="learned policies (quadratic, the paper's; saturated*: clipped at u_max)")
+    ap.add_argument("--policies", nargs="*", default=["saturated-quadratic"], choices=POLICIES,
+                    help="learned policies (saturated-quadratic, the learner's default: clipped at u_max, the LQ "
+                         "law designed on the GP model; quadratic: the paper's sine, by policy search)")
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--iterations", type=int, default=None, help="learning iterations (the learner's default)")
     ap.add_argument("--learner-options", metavar="JSON", default="{}",

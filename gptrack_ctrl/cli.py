@@ -154,12 +154,14 @@ def build_parser() -> argparse.ArgumentParser:
                       help="the paper's single or double cart-pole and its reference")
     cmp_.add_argument("--Hr", type=_bounded(int, 1), default=3, help="preview samples (the double cart-pole uses 1)")
     cmp_.add_argument("--policy", choices=POLICIES, default=None,
-                      help="learned policy (default: nested-saturated on the cartpole, the paper's quadratic on the "
-                           "double; saturated*: clipped at u_max like the LQ tracker, nested-*: with an inner "
-                           "bound on the cart's part of the law, linear/quadratic: the paper's sine)")
+                      help="learned policy (default: nested-saturated on the cartpole; on the double "
+                           "saturated-quadratic, the LQ law designed on the GP model; saturated*: clipped at u_max "
+                           "like the LQ tracker, nested-*: with an inner bound on the cart's part of the law, "
+                           "linear/quadratic: the paper's sine)")
     cmp_.add_argument("--seed", type=_bounded(int, 0), default=0, help="seed of the learner and the evaluation")
-    cmp_.add_argument("--iterations", type=_bounded(int, 0), default=8,
-                      help="learning iterations after the random inputs")
+    cmp_.add_argument("--iterations", type=_bounded(int, 0), default=None,
+                      help="learning iterations after the random inputs (default: the learner's, 8 on the "
+                           "cartpole, 18 on the double)")
     cmp_.add_argument("--n-eval", type=_bounded(int, 1), default=20, help="evaluation references")
     cmp_.add_argument("--seconds", type=_bounded(float, 0.0, strict=True), default=30.0,
                       help="length of each evaluation reference in s")

@@ -57,12 +57,19 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates), and
 #: settings that hold for one policy only ("per_policy": the nested cart-pole learners, linear and quadratic,
 #: train over a 4.5 s horizon on two reference speeds at once, the class's and 1.5 times faster, with which
-#: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did)
+#: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did; the
+#: clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
+#: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
+#: held them, and with 45 s of data the model's design at R = 0.01 beat the plant's best LQ tracker)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
                "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": (1.0, 1.5)})},
-    DoubleCartPole: {"horizon": 5.0, "policy": "quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03},
+    DoubleCartPole: {"horizon": 5.0, "policy": "saturated-quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03,
+                     "per_policy": dict.fromkeys((SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind), {
+                         "iterations": 18, "policy_search": False, "choose_by": "noisy-state",
+                         "model_lq_R": (1e-3, 1.78e-3, 3.16e-3, 5.62e-3, 1e-2, 1.78e-2, 3.16e-2, 5.62e-2, 1e-1),
+                         "gp_warm_start": True, "gp_restarts": 0, "sparse_above": None})},
 }
 
 
@@ -169,7 +176,11 @@ class SelfTuningRegulator:
     Constructed with only ``(plant, reference, Hr)`` and fitted with only ``rng`` it follows the paper's
     protocol for that plant: 6 s of uniform random inputs in ``±u_max``, then per iteration a GP fit, a policy
     search on the expected cost over ``horizon`` seconds, and a 3 s rollout on the true plant; 8 iterations give
-    the paper's 30 s budget on the cart-pole (3 s horizon; the double cart-pole: 5 s, quadratic policy).
+    the paper's 30 s budget on the cart-pole (3 s horizon). On the double cart-pole (5 s horizon) the default
+    learner is a self-tuning regulator in the classical sense: per iteration it fits the GP and designs the LQ
+    tracker on the GP mean's linearisation for a grid of input weights, keeps the one with the lowest expected
+    cost when the policy sees the state through the model's noise (``policy_search=False``,
+    ``choose_by="noisy-state"``), and rolls it out; 18 iterations use the 60 s that the protocol allows there.
 
     Six choices make the learning reliable, each measured on the cart-pole (see the README):
 
@@ -204,8 +215,9 @@ class SelfTuningRegulator:
     policy : str, optional
         Policy structure, one of :data:`POLICIES` (``"linear"``, ``"quadratic"``, ``"saturated"``,
         ``"saturated-quadratic"``, ``"nested-saturated"``, ``"nested-quadratic"``); by default the plant's
-        (``PAPER_SETTINGS``): the paper's quadratic policy on the double cart-pole, the nested saturated one on
-        the cart-pole (the paper's is the sine linear).
+        (``PAPER_SETTINGS``): the clipped quadratic policy on the double cart-pole (the paper's is the sine
+        quadratic), which holds the LQ law that the learner designs there on its GP model, the nested saturated
+        one on the cart-pole (the paper's is the sine linear).
         ``"linear"``/``"quadratic"``: the paper's sine-squashed policies. ``"saturated"``:
         ``u = clip(K x_tr + b, -u_max, u_max)`` (:class:`~gptrack_ctrl.policies.SaturatedLinearPolicy`), the
         form of the LQ tracker;
@@ -309,43 +321,55 @@ class SelfTuningRegulator:
         state and on the preview, which sets the steady-state tracking error, is left as it is.
     robust_std : float
         Relative size of those perturbations.
-    choose_by : {"objective", "noisy-state"}
-        How each iteration's policy is chosen. ``"objective"`` (default): the lowest search result on the
-        search objective. ``"noisy-state"``: the lowest expected cost when the policy sees the state through
-        the GP's noise (``u = pi(x + v, preview)``, ``v ~ N(0, diag(model.noise_var))``, as with
-        ``observation_noise="model"``), among the search results and every model-LQ design of
+    choose_by : {"objective", "noisy-state"}, optional
+        How each iteration's policy is chosen; by default the plant's for the policy (``"noisy-state"`` for
+        the clipped policies on the double cart-pole, ``"objective"`` otherwise). ``"objective"``: the lowest
+        search result on the search objective. ``"noisy-state"``: the lowest expected cost when the policy sees
+        the state through the GP's noise (``u = pi(x + v, preview)``, ``v ~ N(0, diag(model.noise_var))``, as
+        with ``observation_noise="model"``), among the search results and every model-LQ design of
         ``model_lq_R``. The search itself is unchanged; a policy whose expected cost holds only for a
         noise-free state then loses to one that holds with the noise. Its :attr:`history` records which was
         chosen; the predicted cost is the chosen policy's on the search objective.
-    policy_search : bool
+    policy_search : bool, optional
         ``False``: no gradient search; each iteration's policy is the best of the model-LQ designs of
         ``model_lq_R`` by ``choose_by``'s criterion (the expected cost, or the noisy-state cost), so the learned
         tracker is the LQ law designed on the GP model's own linearisation, its input weight chosen by the
         model. It needs ``model_lq_R`` and a clipped policy, which holds the LQ law itself. Then the GP can
-        take more data than a search at that size could afford. ``True`` (default): the search as above.
+        take more data than a search at that size could afford. ``True``: the search as above. By default the
+        plant's for the policy: ``False`` for the clipped policies (``"saturated"``, ``"saturated-quadratic"``)
+        on the double cart-pole, where the search's policies drop the links on the plant that LQ designs on
+        the same model hold, ``True`` otherwise.
     final_search : bool
         After the last rollout, refit the GP on all the data and search the policy once more (no extra
         interaction); recorded as one more :attr:`history` entry without a rollout (realised cost NaN).
-    gp_restarts, opt_maxiter, opt_restarts : int
-        GP training restarts, L-BFGS-B iterations and restarts of the policy search.
-    gp_warm_start : bool
+    gp_restarts : int, optional
+        GP training restarts; by default the plant's for the policy (0 with the double cart-pole's model-LQ
+        learner, whose training is warm-started; 1 otherwise).
+    opt_maxiter, opt_restarts : int
+        L-BFGS-B iterations and restarts of the policy search.
+    gp_warm_start : bool, optional
         Start each iteration's GP training from the previous model's hyperparameters (the ``gp_restarts``
         extra starts then perturb those) instead of pilco's start from the data. With a few rollouts more data
         the optimum moves little, so with ``gp_restarts=0`` the training takes a fraction of the time at large
-        ``N``. ``False`` (default): every model is trained afresh.
+        ``N``. ``False``: every model is trained afresh. By default the plant's for the policy (``True`` with
+        the double cart-pole's model-LQ learner, ``False`` otherwise).
     search_workers : int, optional
         Threads for the policy searches of one iteration (one from the current policy, one from the model-LQ
         start), which run side by side: ``None`` (default) one per search up to the CPUs available, ``1`` one
         after the other. The learned controller does not depend on it. In a sweep of one process per core, 1.
         With ``opt_restarts`` each search draws its restarts from its own child of the fit's generator
         (``Generator.spawn``), so the fit's later draws do not depend on the restarts.
-    sparse_above, n_inducing : int
+    sparse_above : "auto", int or None
         Above ``sparse_above`` training pairs the dynamics model is the FITC sparse GP with ``n_inducing``
         inducing inputs drawn from the data (``None``: always the exact GP). The propagation's cost then
-        grows with ``n_inducing`` instead of ``N`` (timings in the README). The default, 600, keeps both
-        plants' 30 s budgets exact (200 pairs on the cart-pole, at most 540 on the double cart-pole): on the
-        double cart-pole a FITC model of 100-200 inducing inputs predicts a working LQ tracker to fall, where
-        the exact GP on the same data predicts its cost well, so the sparse model serves larger budgets only.
+        grows with ``n_inducing`` instead of ``N`` (timings in the README). ``"auto"`` (default): the plant's
+        for the policy, 600 except with the double cart-pole's model-LQ learner, where it is ``None``: its
+        60 s give up to 1140 pairs, it runs no search through the propagation, and on the double cart-pole a
+        FITC model of 100-200 inducing inputs predicts a working LQ tracker to fall, where the exact GP on the
+        same data predicts its cost well. 600 keeps both plants' 30 s budgets exact (200 pairs on the
+        cart-pole, at most 540 on the double cart-pole), so the sparse model serves larger budgets only.
+    n_inducing : int
+        Inducing inputs of the sparse model.
     optimize_inducing : bool
         Optimise the inducing inputs jointly with the hyperparameters (FITC marginal likelihood) instead of
         holding the drawn ones fixed.
@@ -366,6 +390,9 @@ class SelfTuningRegulator:
         The reference filter the belief propagation predicts the preview with: the class's, its noise scaled
         by ``train_noise`` (by its first factor; with several factors each start belief is propagated with
         its own training law's filter).
+    default_iterations : int
+        The iterations :meth:`fit` runs by default: 8 (30 s of interaction with the 3 s rollouts), 18 (60 s)
+        with the double cart-pole's model-LQ learner.
     fit_seconds : float
         Wall time of the last :meth:`fit`.
     """
@@ -379,11 +406,11 @@ class SelfTuningRegulator:
                  observation_noise: Any = "none",
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
                  robust_pairs: int = 0,
-                 robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str = "objective",
-                 policy_search: bool = True, final_search: bool = False,
-                 gp_restarts: int = 1, gp_warm_start: bool = False, opt_maxiter: int = 100, opt_restarts: int = 0,
-                 search_workers: int | None = None,
-                 sparse_above: int | None = 600, n_inducing: int = 100, optimize_inducing: bool = False,
+                 robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str | None = None,
+                 policy_search: bool | None = None, final_search: bool = False,
+                 gp_restarts: int | None = None, gp_warm_start: bool | None = None, opt_maxiter: int = 100,
+                 opt_restarts: int = 0, search_workers: int | None = None,
+                 sparse_above: int | str | None = "auto", n_inducing: int = 100, optimize_inducing: bool = False,
                  progress: bool = True) -> None:
         if not isinstance(plant, Plant):
             raise TypeError(f"plant must be a Plant, got {type(plant).__name__}")
@@ -477,10 +504,11 @@ class SelfTuningRegulator:
         if robust_mode not in ("independent", "gain"):
             raise ValueError(f"robust_mode must be 'independent' or 'gain', got {robust_mode!r}")
         self.robust_mode = robust_mode
+        choose_by = paper.get("choose_by", "objective") if choose_by is None else choose_by
         if choose_by not in ("objective", "noisy-state"):
             raise ValueError(f"choose_by must be 'objective' or 'noisy-state', got {choose_by!r}")
         self.choose_by = choose_by
-        self.policy_search = bool(policy_search)
+        self.policy_search = bool(paper.get("policy_search", True) if policy_search is None else policy_search)
         if not self.policy_search and (not self.model_lq_R.size or policy not in _CLIPPED):
             raise ValueError("policy_search=False chooses among the model-LQ designs: it needs model_lq_R and a "
                              f"clipped policy (one of {sorted(_CLIPPED)}), got model_lq_R={model_lq_R!r}, "
@@ -493,12 +521,18 @@ class SelfTuningRegulator:
                              f"initial_seconds = {initial_seconds}")
         self.rollout_steps = max(1, round(rollout_seconds / plant.dt))
         self.x0_std = float(x0_std)
-        self.gp_restarts = positive_int("gp_restarts", gp_restarts, minimum=0)
-        self.gp_warm_start = bool(gp_warm_start)
+        self.gp_restarts = positive_int("gp_restarts", paper.get("gp_restarts", 1) if gp_restarts is None else
+                                        gp_restarts, minimum=0)
+        self.gp_warm_start = bool(paper.get("gp_warm_start", False) if gp_warm_start is None else gp_warm_start)
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
         self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
+        if isinstance(sparse_above, str):
+            if sparse_above != "auto":
+                raise ValueError(f"sparse_above must be 'auto', None or a number of pairs, got {sparse_above!r}")
+            sparse_above = paper.get("sparse_above", 600)
         self.sparse_above = None if sparse_above is None else positive_int("sparse_above", sparse_above)
+        self.default_iterations = int(paper.get("iterations", 8))
         self.n_inducing = positive_int("n_inducing", n_inducing)
         self.optimize_inducing = bool(optimize_inducing)
         self.progress = bool(progress)
@@ -583,13 +617,16 @@ class SelfTuningRegulator:
                                  inducing=self.n_inducing if sparse else None,
                                  optimize_inducing=self.optimize_inducing and sparse)
 
-    def fit(self, iterations: int = 8, rng: np.random.Generator | int | None = None) -> SelfTuningRegulator:
+    def fit(self, iterations: int | None = None, rng: np.random.Generator | int | None = None
+            ) -> SelfTuningRegulator:
         """Run the learning loop.
 
         Parameters
         ----------
-        iterations : int
-            Policy-search/rollout iterations after the random-input interaction (paper: 8).
+        iterations : int, optional
+            Policy-search (or design) and rollout iterations after the random-input interaction; by default
+            :attr:`default_iterations` (the paper's 8, 30 s in all; 18 on the double cart-pole's model-LQ
+            learner, 60 s).
         rng : numpy.random.Generator, int or None
             The only source of randomness: a Generator, an int seed (the same seed gives the same
             controller), or ``None`` for fresh OS entropy.
@@ -603,7 +640,8 @@ class SelfTuningRegulator:
         -------
         self
         """
-        iterations = positive_int("iterations", iterations, minimum=0)
+        iterations = positive_int("iterations", self.default_iterations if iterations is None else iterations,
+                                  minimum=0)
         rng = as_rng("rng", rng)
         self.history, self.rollouts, self.model = [], [], None
         random_inputs = _RandomInputs(self.plant, rng)

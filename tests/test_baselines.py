@@ -135,14 +135,14 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     assert fit["interaction_seconds"] == pytest.approx(0.5 + 3.0)  # the random inputs, then one 3 s rollout
     assert len(fit["trajectory"]["tip_distance"]) == 20 and (tmp_path / "figure8.png").stat().st_size > 0
     md = (tmp_path / "figure8.md").read_text()
-    assert "learned quadratic | 0 |" in md
+    assert "learned saturated-quadratic | 0 |" in md
     # the LQ grid replays the common references: its design at the tuned R is the LQ baseline itself
     grid = base["lq_grid"]
     i = int(np.argmin(np.abs(np.log(np.asarray(grid["R"]) / base["best_R"]))))
     assert grid["mean"][i] == pytest.approx(base["LQ H=100"]["mean"], rel=1e-12)
     assert grid["falls"][i] == base["LQ H=100"]["falls"]
     assert fit["model_lq"]["R"] == grid["R"] and np.all(np.isfinite(fit["model_lq"]["mean"]))
-    assert "| GP model of learned quadratic, seed 0 |" in md and "| the plant |" in md
+    assert "| GP model of learned saturated-quadratic, seed 0 |" in md and "| the plant |" in md
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
-from gptrack_ctrl.plants import CartPole, Plant
+from gptrack_ctrl.plants import CartPole, DoubleCartPole, Plant
 from gptrack_ctrl.policies import NestedQuadraticPolicy, NestedSaturatedPolicy, SaturatedLinearPolicy
 from gptrack_ctrl.propagate import long_term_cost
 from gptrack_ctrl.reference import LinearReference, cart_position_map
@@ -336,6 +336,29 @@ def test_without_the_search_the_policy_is_the_best_model_lq_design(problem, fitt
     assert all(r.chosen.startswith("model-LQ R=") for r in fit.history[1:])
     table = evaluate({"learned": fit.controller}, plant, ref, 5, 100, np.random.default_rng(10))
     assert table.falls[0] == 0
+
+
+def test_double_cartpole_defaults_are_the_model_lq_learner_and_the_search_keeps_its_own():
+    """Constructed with only (plant, reference, Hr), the double cart-pole's learner designs the LQ law on its GP
+    model over 60 s of interaction (18 iterations, exact GP, warm-started training); the paper's sine
+    quadratic policy keeps the search and the 30 s defaults; explicit arguments win over the plant's."""
+    plant = DoubleCartPole()
+    ref = LinearReference.sinusoid(0.8, plant.dt, plant.l1, cart_position_map(plant.n, 2))
+    stc = SelfTuningRegulator(plant, ref, 1, progress=False)
+    assert stc.policy_kind == "saturated-quadratic" and not stc.policy_search and stc.choose_by == "noisy-state"
+    assert stc.default_iterations == 18 and stc.sparse_above is None and stc.H == 100
+    assert stc.gp_warm_start and stc.gp_restarts == 0 and stc.model_lq_R.size == 9
+    assert (stc.initial_steps + stc.default_iterations * stc.rollout_steps) * plant.dt == pytest.approx(60.0)
+    paper = SelfTuningRegulator(plant, ref, 1, policy="quadratic", progress=False)
+    assert paper.policy_search and paper.choose_by == "objective" and not paper.model_lq_R.size
+    assert paper.default_iterations == 8 and paper.sparse_above == 600 and paper.gp_restarts == 1
+    assert not paper.gp_warm_start
+    own = SelfTuningRegulator(plant, ref, 1, policy_search=True, choose_by="objective", sparse_above=300,
+                              gp_restarts=2, gp_warm_start=False, progress=False)
+    assert own.policy_search and own.choose_by == "objective" and own.sparse_above == 300
+    assert own.gp_restarts == 2 and not own.gp_warm_start and own.default_iterations == 18
+    with pytest.raises(ValueError, match="sparse_above"):
+        SelfTuningRegulator(plant, ref, 1, sparse_above="never", progress=False)
 
 
 def test_gp_warm_start_trains_each_model_from_the_previous_one(problem, monkeypatch):
