@@ -785,9 +785,9 @@ class SelfTuningRegulator:
         designs = self._model_lq_designs()
         candidates = [policy for _, policy in designs]
         t0 = time.perf_counter()
-        values = [self._expected_cost(p, mean0, cov0, obs_noise_var) for p in candidates]
         if not self.policy_search:
-            return self._choose_design(designs, values, mean0, cov0, t0)
+            return self._choose_design(designs, mean0, cov0, t0)
+        values = [self._expected_cost(p, mean0, cov0, obs_noise_var) for p in candidates]
         perturbations = self.perturbations(self._policy.params.size, rng)
         starts = [self._policy]
         if candidates and np.isfinite(min(values)):
@@ -817,20 +817,31 @@ class SelfTuningRegulator:
                 best = replace(best, policy=policy, value=value)
         return replace(best, seconds=time.perf_counter() - t0), chosen
 
-    def _choose_design(self, designs: list[tuple[float, Policy]], values: list[float], mean0: np.ndarray,
-                       cov0: np.ndarray, t0: float) -> tuple[OptimizationResult | None, str]:
+    def _choose_design(self, designs: list[tuple[float, Policy]], mean0: np.ndarray, cov0: np.ndarray, t0: float
+                       ) -> tuple[OptimizationResult | None, str]:
         """Without the search: the model-LQ design with the lowest expected cost (``choose_by="objective"``) or
-        noisy-state cost; ``None`` when no design could be made or scored."""
-        scores = values
+        noisy-state cost; ``None`` when no design could be made or scored.
+
+        With the noisy-state criterion only the chosen design is also scored on the search objective (its
+        predicted cost); should that propagation fail, the next design by the criterion is taken.
+        """
+        def objective(policy: Policy) -> float:
+            return self._expected_cost(policy, mean0, cov0, self.obs_noise_var)
+
         if self.choose_by == "noisy-state":
             noise_var = np.asarray(self.model.noise_var, dtype=float)
-            scores = [self._expected_cost(p, mean0, cov0, noise_var) if np.isfinite(v) else np.inf
-                      for (_, p), v in zip(designs, values)]
-        if not designs or not np.isfinite(min(scores)):
-            return None, ""
-        k = int(np.argmin(scores))
-        (R, policy), value = designs[k], values[k]
-        return OptimizationResult(policy, value, value, seconds=time.perf_counter() - t0), f"model-LQ R={R:.3g}"
+            scores = [self._expected_cost(p, mean0, cov0, noise_var) for _, p in designs]
+        else:
+            scores = [objective(p) for _, p in designs]
+        for k in np.argsort(scores, kind="stable"):
+            if not np.isfinite(scores[k]):
+                break
+            R, policy = designs[k]
+            value = scores[k] if self.choose_by == "objective" else objective(policy)
+            if np.isfinite(value):
+                return (OptimizationResult(policy, value, value, seconds=time.perf_counter() - t0),
+                        f"model-LQ R={R:.3g}")
+        return None, ""
 
     def history_table(self) -> str:
         """The learning history as Markdown."""
