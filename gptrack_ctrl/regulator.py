@@ -60,7 +60,8 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did; the
 #: clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
 #: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
-#: held them, and with 45 s of data the model's design at R = 0.01 beat the plant's best LQ tracker)
+#: held them, and with these settings three seeds gave 1.13-1.15 times the plant's best LQ tracker's cost,
+#: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
