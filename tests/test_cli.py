@@ -30,9 +30,11 @@ def test_help_shows_defaults_without_rst(monkeypatch, capsys):
         main(["compare", "--help"])
     text = capsys.readouterr().out
     assert info.value.code == 0 and "``" not in text and ":class:" not in text
-    for default in ("(default: 3)", "(default: 8)", "(default: 20)", "(default: 30.0)", "(default: gptrack_out)"):
+    for default in ("(default: 3)", "(default: 20)", "(default: 30.0)", "(default: gptrack_out)"):
         assert default in text
-    assert "default: nested-saturated on the cartpole" in " ".join(text.split()) and "(default: None)" not in text
+    words = " ".join(text.split())
+    assert "default: nested-saturated on the cartpole" in words and "(default: None)" not in text
+    assert "(default: the learner's, 8 on the cartpole, 18 on the double)" in words
     assert main([]) == 0 and "compare" in capsys.readouterr().out
 
 
@@ -61,10 +63,14 @@ def test_bad_options_are_argparse_errors_before_any_work(monkeypatch, capsys, ar
     assert info.value.code == 2 and message in capsys.readouterr().err
 
 
-def test_double_cartpole_learns_the_papers_quadratic_policy_and_the_cartpole_its_nested_saturated_one():
+def test_double_cartpole_learns_the_model_lq_design_and_the_cartpole_its_nested_saturated_policy():
     args = build_parser().parse_args(["compare", "--plant", "double", "--quiet"])
     plant, reference, Hr = paper_problem("double")
-    assert learner(args, plant, reference, Hr).policy_kind == "quadratic"
+    stc = learner(args, plant, reference, Hr)
+    assert stc.policy_kind == "saturated-quadratic" and not stc.policy_search
+    assert args.iterations is None and stc.default_iterations == 18     # fit(iterations=None): the learner's
+    args = build_parser().parse_args(["compare", "--plant", "double", "--quiet", "--policy", "quadratic"])
+    assert learner(args, plant, reference, Hr).policy_search
     args = build_parser().parse_args(["compare", "--quiet"])
     assert learner(args, *paper_problem("cartpole")[:2], 3).policy_kind == "nested-saturated"
     args = build_parser().parse_args(["compare", "--quiet", "--policy", "linear"])
