@@ -158,7 +158,8 @@ class IterationRecord:
         The GP fit or the policy search failed and the previous policy was kept.
     chosen : str
         Where the iteration's policy came from: ``"search"``, or with ``choose_by="noisy-state"`` possibly
-        ``"model-LQ R=..."``; empty at iteration 0 and where every search failed.
+        ``"model-LQ R=..."`` (always that with ``policy_search=False``); empty at iteration 0 and where every
+        search or design failed.
     """
 
     iteration: int
