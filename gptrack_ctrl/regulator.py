@@ -772,6 +772,11 @@ class SelfTuningRegulator:
         except FloatingPointError:
             return np.inf
 
+    def _noisy_state_cost(self, policy: Policy, mean0: np.ndarray, cov0: np.ndarray) -> float:
+        """``choose_by="noisy-state"``'s criterion: :meth:`_expected_cost` with the policy seeing the state
+        through the GP's noise variances."""
+        return self._expected_cost(policy, mean0, cov0, np.asarray(self.model.noise_var, dtype=float))
+
     def _improve(self, mean0: np.ndarray, cov0: np.ndarray, rng: np.random.Generator
                  ) -> tuple[OptimizationResult | None, str]:
         """Policy search from the current policy and from the best model-LQ start; the lower cost wins (or,
@@ -783,12 +788,12 @@ class SelfTuningRegulator:
         the scoring and the searches.
         With ``robust_pairs`` the perturbations of the robust objective are drawn here, once for all starts.
         """
-        obs_noise_var = self.obs_noise_var
         designs = self._model_lq_designs()
-        candidates = [policy for _, policy in designs]
         t0 = time.perf_counter()
         if not self.policy_search:
             return self._choose_design(designs, mean0, cov0, t0)
+        obs_noise_var = self.obs_noise_var
+        candidates = [policy for _, policy in designs]
         values = [self._expected_cost(p, mean0, cov0, obs_noise_var) for p in candidates]
         perturbations = self.perturbations(self._policy.params.size, rng)
         starts = [self._policy]
@@ -810,10 +815,9 @@ class SelfTuningRegulator:
             return None, ""
         best, chosen = min(good, key=lambda r: r.value), "search"
         if self.choose_by == "noisy-state":
-            noise_var = np.asarray(self.model.noise_var, dtype=float)
             pool = [(r.policy, r.value, "search") for r in good] + [
                 (p, v, f"model-LQ R={R:.3g}") for (R, p), v in zip(designs, values) if np.isfinite(v)]
-            scores = [self._expected_cost(p, mean0, cov0, noise_var) for p, _, _ in pool]
+            scores = [self._noisy_state_cost(p, mean0, cov0) for p, _, _ in pool]
             if np.isfinite(min(scores)):
                 policy, value, chosen = pool[int(np.argmin(scores))]
                 best = replace(best, policy=policy, value=value)
@@ -831,8 +835,7 @@ class SelfTuningRegulator:
             return self._expected_cost(policy, mean0, cov0, self.obs_noise_var)
 
         if self.choose_by == "noisy-state":
-            noise_var = np.asarray(self.model.noise_var, dtype=float)
-            scores = [self._expected_cost(p, mean0, cov0, noise_var) for _, p in designs]
+            scores = [self._noisy_state_cost(p, mean0, cov0) for _, p in designs]
         else:
             scores = [objective(p) for _, p in designs]
         for k in np.argsort(scores, kind="stable"):
