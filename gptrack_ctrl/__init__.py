@@ -10,6 +10,7 @@ from ._io import load
 from .costs import QuadraticCost, SaturatingCost, tracking_cost
 from .dynamics import DynamicsModel
 from .estimate import KalmanObserver, OutputFeedback, UnscentedObserver
+from .governor import ReferenceGovernor
 from .gp import GPModel
 from .lq import LQTracker, design_lq_tracker, tune_lq_tracker
 from .nmpc import NMPCSolverWarning, NMPCTracker, design_nmpc_tracker
@@ -33,8 +34,8 @@ __version__ = "0.1.0"
 __all__ = [
     "CartPole", "DoubleCartPole", "DynamicsModel", "GPModel", "KalmanObserver", "LQTracker", "LearnedTracker",
     "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "NestedQuadraticPolicy",
-    "NestedSaturatedPolicy", "OutputFeedback", "Plant",
-    "QuadraticCost", "QuadraticPolicy", "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost",
+    "NestedSaturatedPolicy", "OutputFeedback", "Plant", "QuadraticCost", "QuadraticPolicy", "ReferenceGovernor",
+    "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost",
     "SelfTuningRegulator", "TipCost", "Trajectory", "UnscentedObserver", "ZeroController", "cart_position_map",
     "design_lq_tracker", "design_nmpc_tracker", "evaluate", "load", "long_term_cost", "optimize_policy",
     "predict_trajectory", "simulate", "tracking_cost", "tune_lq_tracker",

@@ -33,6 +33,7 @@ KINDS: dict[str, tuple[str, str]] = {
     "KalmanObserver": ("gptrack_ctrl.estimate", "KalmanObserver"),
     "UnscentedObserver": ("gptrack_ctrl.estimate", "UnscentedObserver"),
     "OutputFeedback": ("gptrack_ctrl.estimate", "OutputFeedback"),
+    "ReferenceGovernor": ("gptrack_ctrl.governor", "ReferenceGovernor"),
 }
 
 

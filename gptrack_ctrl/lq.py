@@ -458,8 +458,7 @@ def design_lq_tracker(sys: control.StateSpace, Hr: int, *, Q: object, R: object,
     # --- augmented problem ----------------------------------------------------------------------------
     A_r, B_r, C_r = reference.augment(Hr)
     p = reference.p
-    A_tr = scipy.linalg.block_diag(A, A_r)
-    B_tr = np.vstack([B, np.zeros((p * Hr, m))])
+    A_tr, B_tr = augmented_model(A, B, A_r)
     E = np.hstack([np.eye(n), -C_r])
     Q_tr = E.T @ Q @ E
     Q_tr = 0.5 * (Q_tr + Q_tr.T)
@@ -471,6 +470,19 @@ def design_lq_tracker(sys: control.StateSpace, Hr: int, *, Q: object, R: object,
         _warn_if_unstable(A_tr, B_tr, K, n, horizon)
     return LQTracker(K, Hr=Hr, n=n, p=p, A_tr=A_tr, B_tr=B_tr, Q_tr=Q_tr, B_r=B_r, C_r=C_r, P=P, Q=Q, R=R,
                      horizon=horizon, u_max=u_max, dt=sys.dt)
+
+
+def augmented_model(A: np.ndarray, B: np.ndarray, A_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The plant ``x' = A x + B u`` and the preview state ``x_r' = A_r x_r`` (its mean) stacked.
+
+    Returns
+    -------
+    A_tr : ndarray [n + p*Hr, n + p*Hr]
+        ``blockdiag(A, A_r)``.
+    B_tr : ndarray [n + p*Hr, m]
+        ``[B; 0]``.
+    """
+    return scipy.linalg.block_diag(A, A_r), np.vstack([B, np.zeros((A_r.shape[0], B.shape[1]))])
 
 
 def _infinite_horizon(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,

@@ -473,6 +473,12 @@ class _Policy:
         """
         return _moments(self, *self._check_gaussian(mean, cov))
 
+    @numpy_api
+    def small_signal_gain(self) -> np.ndarray:
+        """``du/dx_tr`` at ``x_tr = 0`` [m, q]: the linear law the policy applies near the origin (for a clipped
+        policy ``K`` itself, for a sine one ``u_max K``)."""
+        return jax.jacfwd(self.jax_apply)(jnp.zeros(self.q))
+
     # --- persistence --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """Plain description: ``{"kind": str, "u_max": array, <parameter arrays>, <static structure>}`` (copies)."""

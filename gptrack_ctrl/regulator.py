@@ -17,11 +17,21 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import _io
-from ._checks import as_nonnegative, as_rng, as_vector, is_sample_period, nonnegative_float, positive_int, state_indices
+from ._checks import (
+    as_nonnegative,
+    as_rng,
+    as_vector,
+    is_sample_period,
+    nonnegative_float,
+    positive_int,
+    positive_std,
+    state_indices,
+)
 from .costs import TipTrackingCost, tracking_cost
 from .dynamics import DynamicsModel
+from .governor import ReferenceGovernor
 from .gp import GPOptimizationWarning
-from .lq import LQTracker, design_lq_tracker
+from .lq import LQTracker, augmented_model, design_lq_tracker
 from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_from_starts
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
@@ -61,7 +71,9 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
 #: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
 #: held them, and with these settings three seeds gave 1.13-1.15 times the plant's best LQ tracker's cost,
-#: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls)
+#: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls; their tracker sits behind a
+#: reference governor that keeps the model's predicted link angles within 0.06 rad, the bound of the lowest
+#: cost on references other than the evaluation's, which holds the fast starts that saturate the LQ law)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
@@ -70,7 +82,7 @@ PAPER_SETTINGS: dict[type, dict[str, Any]] = {
                      "per_policy": dict.fromkeys((SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind), {
                          "iterations": 18, "policy_search": False, "choose_by": "noisy-state",
                          "model_lq_R": (1e-3, 1.78e-3, 3.16e-3, 5.62e-3, 1e-2, 1.78e-2, 3.16e-2, 5.62e-2, 1e-1),
-                         "gp_warm_start": True, "gp_restarts": 0, "sparse_above": None})},
+                         "gp_warm_start": True, "gp_restarts": 0, "sparse_above": None, "governor_angle": 0.06})},
 }
 
 
@@ -375,6 +387,15 @@ class SelfTuningRegulator:
     optimize_inducing : bool
         Optimise the inducing inputs jointly with the hyperparameters (FITC marginal likelihood) instead of
         holding the drawn ones fixed.
+    governor_angle : "auto", float or None
+        Put the learned tracker behind a reference governor on the GP model
+        (:class:`~gptrack_ctrl.governor.ReferenceGovernor`): the preview it sees moves toward the true one only
+        as fast as the closed loop of the model's linearisation, with the policy's small-signal law and over
+        ``horizon``, keeps the input within ``u_max`` and every angle of the plant within ``±governor_angle``
+        rad. A fast reference start then eases the tracker in instead of saturating it into a fall; once it
+        has caught up the governor is inactive. The learning rollouts run the policy alone. ``None``: no
+        governor. ``"auto"`` (default): the plant's for the policy, 0.06 rad with the double cart-pole's
+        model-LQ learner, ``None`` otherwise.
     progress : bool
         Show progress bars.
 
@@ -413,7 +434,7 @@ class SelfTuningRegulator:
                  gp_restarts: int | None = None, gp_warm_start: bool | None = None, opt_maxiter: int = 100,
                  opt_restarts: int = 0, search_workers: int | None = None,
                  sparse_above: int | str | None = "auto", n_inducing: int = 100, optimize_inducing: bool = False,
-                 progress: bool = True) -> None:
+                 governor_angle: float | str | None = "auto", progress: bool = True) -> None:
         if not isinstance(plant, Plant):
             raise TypeError(f"plant must be a Plant, got {type(plant).__name__}")
         if not isinstance(reference, LinearReference):
@@ -537,6 +558,12 @@ class SelfTuningRegulator:
         self.default_iterations = int(paper.get("iterations", 8))
         self.n_inducing = positive_int("n_inducing", n_inducing)
         self.optimize_inducing = bool(optimize_inducing)
+        if isinstance(governor_angle, str):
+            if governor_angle != "auto":
+                raise ValueError(f"governor_angle must be 'auto', None or an angle in rad, got {governor_angle!r}")
+            governor_angle = paper.get("governor_angle")
+        self.governor_angle = None if governor_angle is None else float(positive_std("governor_angle",
+                                                                                      governor_angle, 1)[0])
         self.progress = bool(progress)
         self.fit_seconds = float("nan")
         self.history: list[IterationRecord] = []
@@ -594,11 +621,18 @@ class SelfTuningRegulator:
         return self._as_kind(self._linear_class.from_lq(lq))
 
     @property
-    def controller(self) -> LearnedTracker:
-        """The current learned tracker (after :meth:`fit`)."""
+    def controller(self) -> LearnedTracker | ReferenceGovernor:
+        """The current learned tracker (after :meth:`fit`), behind its reference governor with ``governor_angle``."""
         if self._policy is None:
             raise RuntimeError("call fit() first")
-        return LearnedTracker(self._policy, n=self.plant.n, p=self.reference.p, Hr=self.Hr, dt=self.plant.dt)
+        tracker = LearnedTracker(self._policy, n=self.plant.n, p=self.reference.p, Hr=self.Hr, dt=self.plant.dt)
+        if self.governor_angle is None:
+            return tracker
+        sys = self.model.linearize(dt=self.plant.dt)
+        A_tr, B_tr = augmented_model(sys.A, sys.B, self.reference.augment(self.Hr).A_r)
+        bounds = dict.fromkeys(self.plant.angle_indices.tolist(), self.governor_angle)
+        return ReferenceGovernor(tracker, A_tr, B_tr, -self._policy.small_signal_gain(), n=self.plant.n,
+                                 bounds=bounds, u_max=self.plant.u_max, horizon=self.H)
 
     # ------------------------------------------------------------------ interaction
     def _rollout(self, ctrl: Any, T: int, rng: np.random.Generator, index: int = 0) -> Trajectory:

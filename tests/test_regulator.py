@@ -541,3 +541,47 @@ def test_observation_noise_settings(problem):
     for bad in ("gp", None, -0.1, [0.1, 0.1]):
         with pytest.raises(ValueError, match="observation_noise"):
             SelfTuningRegulator(plant, ref, 1, observation_noise=bad)
+
+
+def test_double_cartpole_learner_sits_behind_a_reference_governor_on_its_own_model():
+    """The model-LQ learner's tracker is governed with the GP model's linearisation and the policy's own law;
+    ``governor_angle=None`` (and the searched learner by default) gives the policy alone."""
+    from gptrack_ctrl.dynamics import DynamicsModel
+    from gptrack_ctrl.governor import ReferenceGovernor
+
+    plant = DoubleCartPole()
+    ref = LinearReference.sinusoid(0.8, plant.dt, plant.l1, cart_position_map(plant.n, 2))
+    rng = np.random.default_rng(0)
+    states, inputs = [], []
+    for _ in range(6):  # short random-input episodes near upright
+        x, xs, us = 0.02 * rng.standard_normal(plant.n), [], []
+        for _ in range(12):
+            u = rng.uniform(-3, 3, 1)
+            xs.append(x)
+            us.append(u)
+            x = plant.step(x, u, rng)
+        states.append(np.array(xs + [x]))
+        inputs.append(np.array(us))
+    model = DynamicsModel.fit(states, inputs, restarts=0, rng=rng, maxiter=50, state_inputs=(1, 2, 3, 4, 5))
+    stc = SelfTuningRegulator(plant, ref, 1, progress=False)
+    assert stc.governor_angle == 0.06
+    stc.model = model
+    (R, policy), = [d for d in stc._model_lq_designs() if d[0] == 1e-2]
+    stc._policy = policy
+    gov = stc.controller
+    assert isinstance(gov, ReferenceGovernor) and isinstance(gov.controller, LearnedTracker)
+    assert gov.controller.policy is policy and gov.horizon == stc.H
+    assert gov.bound_indices.tolist() == [2, 4] and np.all(gov.bound_values == 0.06)
+    c = plant.tracking_output
+    design = design_lq_tracker(model.linearize(dt=plant.dt), 1, Q=np.outer(c, c), R=R, reference=ref, horizon=stc.H,
+                               u_max=plant.u_max)
+    np.testing.assert_allclose(gov.K, design.K, atol=1e-10)
+    np.testing.assert_allclose(gov.A_tr, design.A_tr, atol=1e-12)
+    np.testing.assert_allclose(gov.B_tr, design.B_tr, atol=1e-12)
+    plain = SelfTuningRegulator(plant, ref, 1, governor_angle=None, progress=False)
+    plain.model, plain._policy = model, policy
+    assert isinstance(plain.controller, LearnedTracker)
+    assert SelfTuningRegulator(plant, ref, 1, policy="quadratic", progress=False).governor_angle is None
+    for bad in ("always", -0.1, 0.0):
+        with pytest.raises(ValueError, match="governor_angle"):
+            SelfTuningRegulator(plant, ref, 1, governor_angle=bad, progress=False)
