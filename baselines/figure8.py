@@ -11,12 +11,16 @@ Every controller runs on the same ``--n-eval`` references of ``--seconds`` s; a 
 Each (policy, seed) fit is one task of :mod:`gptrack_ctrl.sweep` (``--jobs`` local processes). Outputs in
 ``--out``: ``figure8.json`` (every record), ``figure8.md`` (the tables) and ``figure8.png`` (cart position and
 tip distance against time for the reference, LQ and learned; the learning histories). Beside them, LQ trackers
-for every R of the sweep designed on the plant's linearisation and on each fit's GP model (data only).
+for every R of the sweep designed on the plant's linearisation and on each fit's GP model (data only), the
+best LQ tracker behind the learner's reference governor (same angle bound, on the plant's linearisation), and
+each learned tracker without its governor. ``--repeats K`` also runs every one of these controllers K times
+per reference with independent noise: a fall on one noise draw says little about how likely it is.
 
     python baselines/figure8.py                                   # the default learner, seeds 0 1 2, full protocol
     python baselines/figure8.py --policies quadratic --seeds 0    # the paper's sine quadratic policy, searched
     python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
     python baselines/figure8.py --policies --nmpc                 # NMPC (best LQ R, LQ terminal cost) beside LQ
+    python baselines/figure8.py --repeats 5                       # also the fall rates under repeated noise
     python baselines/figure8.py --replot                          # redraw from OUT/figure8.json
     python baselines/figure8.py --seeds 0 --iterations 1 --n-eval 2 --seconds 2 --out /tmp/f8   # smoke test
 """
@@ -36,6 +40,7 @@ from figure7 import check_learner, learner_options
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
+from gptrack_ctrl.governor import ReferenceGovernor
 from gptrack_ctrl.lq import design_lq_tracker, tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, save_figure
@@ -45,6 +50,7 @@ from gptrack_ctrl.sweep import make_executor, run_tasks
 
 LQ_HORIZON_SECONDS = 5.0
 LQ_NAME, NMPC_NAME = "LQ H=100", "NMPC H=20"  # the NMPC record says which terminal cost it had
+GOVERNED_NAME = "LQ H=100 + governor"
 NMPC_HORIZON, NMPC_SUBSTEPS = 20, 3
 R_GRID = np.logspace(-3, -1, 9)
 
@@ -57,17 +63,31 @@ def _trajectory_record(traj: Trajectory, plant: Any, S: np.ndarray) -> dict[str,
 
 
 def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int,
-              x0_std: float) -> dict[str, Any]:
+              x0_std: float, repeats: int = 1) -> dict[str, Any]:
+    """One rollout per reference (the record), and with ``repeats > 1`` also ``repeats`` per reference."""
     table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
                      x0_std=x0_std, keep_trajectories=True)
-    return {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
-            "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
-            "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
+    record = {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
+              "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
+              "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
+    if repeats > 1:
+        rep = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
+                       x0_std=x0_std, repeats=repeats)
+        record["repeated"] = {"repeats": repeats, "mean": float(rep.mean[0]), "falls": int(rep.falls[0]),
+                              "runs": int(rep.fell[0].size), "fall_rates": rep.fall_rates[0].tolist()}
+    return record
+
+
+def learner_governor_angle() -> float | None:
+    """The angle bound of the default double cart-pole learner's reference governor (rad)."""
+    plant, reference, Hr = paper_problem("double")
+    return SelfTuningRegulator(plant, reference, Hr, progress=False).governor_angle
 
 
 def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool,
-                  nmpc_tail: int = 80) -> dict:
-    """Tune the best-R LQ tracker on the true plant, evaluate it (and NMPC with its R).
+                  nmpc_tail: int = 80, repeats: int = 1) -> dict:
+    """Tune the best-R LQ tracker on the true plant, evaluate it, behind the learner's reference governor
+    (the same angle bound on the plant's linearisation) and NMPC with its R.
 
     With ``nmpc_tail > 0`` the NMPC's terminal cost is the value matrix of the ``nmpc_tail``-step LQ law
     (same Q, R, reference) on the linearisation: 20 nonlinear steps and an LQ tail.
@@ -79,8 +99,14 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
                                 rng=np.random.default_rng(eval_seed), x0_std=x0_std)
     out = {"kind": "baseline", "best_R": sweep.best_R, "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
            "seconds": time.perf_counter() - t0,
-           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std),
+           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std, repeats),
            "lq_grid": lq_grid(plant.linearize(), plant, reference, Hr, n_eval, T, eval_seed, x0_std)}
+    angle = learner_governor_angle()
+    if angle is not None:
+        governed = ReferenceGovernor.for_tracker(lq, dict.fromkeys(plant.angle_indices.tolist(), angle), horizon=H)
+        out[GOVERNED_NAME] = _evaluate(GOVERNED_NAME, governed, plant, reference, n_eval, T, eval_seed, x0_std,
+                                       repeats)
+        out[GOVERNED_NAME]["governor_angle"] = angle
     if nmpc:
         c = plant.tracking_output
         Q = np.outer(c, c)
@@ -98,14 +124,19 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
 
 
 def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, seconds: float, eval_seed: int,
-                 x0_std: float, options: dict) -> dict:
-    """One fit of the self-tuning regulator on the double cart-pole, evaluated on the common references."""
+                 x0_std: float, options: dict, repeats: int = 1) -> dict:
+    """One fit of the self-tuning regulator on the double cart-pole, evaluated on the common references (and
+    without its reference governor, if it has one)."""
     enable_compilation_cache()
     plant, reference, Hr = paper_problem("double")
     stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
     stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
     name, T = f"learned {policy}", round(seconds / plant.dt)
-    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std)
+    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats)
+    if isinstance(stc.controller, ReferenceGovernor):
+        record["governor_angle"] = stc.governor_angle
+        record["without_governor"] = _evaluate(name, stc.controller.controller, plant, reference, n_eval, T,
+                                               eval_seed, x0_std, repeats)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
             "n_data": int(stc.history[-1].n_data),
@@ -134,6 +165,10 @@ def tables(records: list[dict]) -> str:
             "|---|---|---|---|---|---|---|---|",
             f"| {LQ_NAME} (R = {base['best_R']:.3g}) | - | {lq['mean']:.4f} | {lq['stderr']:.4f} | "
             f"{lq['falls']}/{len(lq['costs'])} | 1 | - | - |"]
+    if GOVERNED_NAME in base:
+        gv = base[GOVERNED_NAME]
+        rows.append(f"| {GOVERNED_NAME} ({gv['governor_angle']:g} rad) | - | {gv['mean']:.4f} | {gv['stderr']:.4f} | "
+                    f"{gv['falls']}/{len(gv['costs'])} | {gv['mean'] / lq['mean']:.2f} | - | - |")
     if NMPC_NAME in base:
         nm = base[NMPC_NAME]
         tail = nm.get("terminal_lq_steps", 0)
@@ -145,6 +180,11 @@ def tables(records: list[dict]) -> str:
         rows.append(f"| learned {r['policy']} | {r['seed']} | {r['mean']:.4f} | {r['stderr']:.4f} | "
                     f"{r['falls']}/{len(r['costs'])} | {r['mean'] / lq['mean']:.2f} | {r['fit_seconds']:.0f} | "
                     f"{r['interaction_seconds']:.0f} |")
+        if "without_governor" in r:
+            w = r["without_governor"]
+            rows.append(f"| learned {r['policy']} without its governor | {r['seed']} | {w['mean']:.4f} | "
+                        f"{w['stderr']:.4f} | {w['falls']}/{len(w['costs'])} | {w['mean'] / lq['mean']:.2f} | - | - |")
+    rows += _repeated_table(base, learned, lq)
     with_model_lq = [r for r in learned if "model_lq" in r]
     if with_model_lq and "lq_grid" in base:
         rows += ["", f"{LQ_NAME} trackers designed on a linear model, per R, on the same references: mean cost "
@@ -156,6 +196,27 @@ def tables(records: list[dict]) -> str:
             rows.append(f"| {name} | " + " | ".join(f"{m:.4f} ({f})" for m, f in zip(grid["mean"], grid["falls"]))
                         + " |")
     return "\n".join(rows)
+
+
+def _repeated_table(base: dict, learned: list[dict], lq: dict) -> list[str]:
+    """Markdown rows of the repeated-noise evaluation (empty without one)."""
+    entries = [(f"{LQ_NAME} (R = {base['best_R']:.3g})", "-", lq), (GOVERNED_NAME, "-", base.get(GOVERNED_NAME))]
+    for r in learned:
+        entries += [(f"learned {r['policy']}", r["seed"], r), (f"learned {r['policy']} without its governor",
+                                                                r["seed"], r.get("without_governor"))]
+    entries = [(name, seed, rec["repeated"]) for name, seed, rec in entries if rec and "repeated" in rec]
+    if not entries:
+        return []
+    ref = entries[0][2]["mean"]
+    rows = ["", f"The same references, {entries[0][2]['repeats']} rollouts each with independent noise (the first "
+            "as above): mean cost, falls, and the references with any fall.", "",
+            "| controller | seed | average stage cost | falls | / LQ | references with falls |",
+            "|---|---|---|---|---|---|"]
+    for name, seed, rep in entries:
+        fell = [i for i, rate in enumerate(rep["fall_rates"]) if rate > 0]
+        rows.append(f"| {name} | {seed} | {rep['mean']:.4f} | {rep['falls']}/{rep['runs']} | {rep['mean'] / ref:.2f} | "
+                    f"{', '.join(map(str, fell)) or '-'} |")
+    return rows
 
 
 def plot(records: list[dict], path: Path) -> Path:
@@ -211,6 +272,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each reference in s (20)")
     ap.add_argument("--x0-std", type=float, default=0.01, help="std of the evaluation start about upright (0.01)")
     ap.add_argument("--eval-seed", type=int, default=808, help="seed of the LQ tuning and evaluation references")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="also evaluate every controller this many times per reference with independent noise (1: no)")
     ap.add_argument("--jobs", type=int, default=1, help="local worker processes (1 = in this process)")
     ap.add_argument("--out", default="results/figure8")
     ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure8.json")
@@ -227,7 +290,10 @@ def main(argv: list[str] | None = None) -> int:
         options = learner_options(ap, args.learner_options)
         check_learner(ap, "double", args.policies, options)
         out.mkdir(parents=True, exist_ok=True)
-        common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std}
+        if args.repeats < 1:
+            ap.error(f"--repeats must be >= 1, got {args.repeats}")
+        common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std,
+                  "repeats": args.repeats}
         print("tuning the LQ baseline ...", flush=True)
         records = [baseline_task(**common, nmpc=args.nmpc, nmpc_tail=args.nmpc_tail)]
         tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options, **common}

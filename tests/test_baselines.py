@@ -126,7 +126,7 @@ def test_figure8_rejects_bad_learner_options_before_any_work(tmp_path, capsys):
 def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(tmp_path):
     figure8 = import_baseline("figure8")
     options = '{"horizon": 0.25, "opt_maxiter": 2, "initial_seconds": 0.5, "initial_episodes": 2}'
-    assert figure8.main(["--seeds", "0", "--iterations", "1", "--n-eval", "2", "--seconds", "1",
+    assert figure8.main(["--seeds", "0", "--iterations", "1", "--n-eval", "2", "--seconds", "1", "--repeats", "2",
                          "--learner-options", options, "--out", str(tmp_path)]) == 0
     records = __import__("json").loads((tmp_path / "figure8.json").read_text())["records"]
     base, fit = records
@@ -143,6 +143,17 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     assert grid["falls"][i] == base["LQ H=100"]["falls"]
     assert fit["model_lq"]["R"] == grid["R"] and np.all(np.isfinite(fit["model_lq"]["mean"]))
     assert "| GP model of learned saturated-quadratic, seed 0 |" in md and "| the plant |" in md
+    # the learner's reference governor: beside the learned tracker its bare policy, beside LQ the governed LQ
+    assert fit["governor_angle"] == base["LQ H=100 + governor"]["governor_angle"] == 0.06
+    assert len(fit["without_governor"]["costs"]) == 2 and "without its governor | 0 |" in md
+    assert "| LQ H=100 + governor (0.06 rad) |" in md
+    # repeated noise: two rollouts per reference for every controller
+    rep = base["LQ H=100"]["repeated"]
+    assert rep["runs"] == 4 and rep["repeats"] == 2 and len(rep["fall_rates"]) == 2
+    assert fit["repeated"]["runs"] == fit["without_governor"]["repeated"]["runs"] == 4
+    assert "| controller | seed | average stage cost | falls | / LQ | references with falls |" in md
+    with pytest.raises(SystemExit):
+        figure8.main(["--repeats", "0", "--out", str(tmp_path / "bad")])
 
 
 @pytest.fixture(scope="module")
