@@ -15,12 +15,14 @@ for every R of the sweep designed on the plant's linearisation and on each fit's
 best LQ tracker behind the learner's reference governor (same angle bound, on the plant's linearisation), and
 each learned tracker without its governor. ``--repeats K`` also runs every one of these controllers K times
 per reference with independent noise: a fall on one noise draw says little about how likely it is.
+``--other-references S ...`` scores them on other reference sets too (those of ``--eval-seed S``).
 
     python baselines/figure8.py                                   # the default learner, seeds 0 1 2, full protocol
     python baselines/figure8.py --policies quadratic --seeds 0    # the paper's sine quadratic policy, searched
     python baselines/figure8.py --policies linear --seeds 0       # does the linear policy stabilise?
     python baselines/figure8.py --policies --nmpc                 # NMPC (best LQ R, LQ terminal cost) beside LQ
     python baselines/figure8.py --repeats 5                       # also the fall rates under repeated noise
+    python baselines/figure8.py --repeats 5 --other-references 2027 4241   # ... and on two other reference sets
     python baselines/figure8.py --replot                          # redraw from OUT/figure8.json
     python baselines/figure8.py --seeds 0 --iterations 1 --n-eval 2 --seconds 2 --out /tmp/f8   # smoke test
 """
@@ -63,19 +65,31 @@ def _trajectory_record(traj: Trajectory, plant: Any, S: np.ndarray) -> dict[str,
 
 
 def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int,
-              x0_std: float, repeats: int = 1) -> dict[str, Any]:
-    """One rollout per reference (the record), and with ``repeats > 1`` also ``repeats`` per reference."""
+              x0_std: float, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict[str, Any]:
+    """One rollout per reference (the record); with ``repeats > 1`` also ``repeats`` per reference, and on the
+    references of each of ``other_seeds`` (drawn as ``eval_seed`` draws its own) both again."""
     table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
                      x0_std=x0_std, keep_trajectories=True)
     record = {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
               "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
               "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
     if repeats > 1:
-        rep = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
-                       x0_std=x0_std, repeats=repeats)
-        record["repeated"] = {"repeats": repeats, "mean": float(rep.mean[0]), "falls": int(rep.falls[0]),
-                              "runs": int(rep.fell[0].size), "fall_rates": rep.fall_rates[0].tolist()}
+        record["repeated"] = _scores(controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats)
+    if other_seeds:
+        record["other_references"] = {
+            str(seed): {"single": _scores(controller, plant, reference, n_eval, T, seed, x0_std, 1),
+                        **({"repeated": _scores(controller, plant, reference, n_eval, T, seed, x0_std, repeats)}
+                           if repeats > 1 else {})} for seed in other_seeds}
     return record
+
+
+def _scores(controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int, x0_std: float,
+            repeats: int) -> dict[str, Any]:
+    """Mean cost, falls and per-reference fall rates of ``repeats`` rollouts per reference of ``eval_seed``."""
+    table = evaluate([controller], plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1), x0_std=x0_std,
+                     repeats=repeats)
+    return {"repeats": repeats, "mean": float(table.mean[0]), "falls": int(table.falls[0]),
+            "runs": int(table.fell[0].size), "fall_rates": table.fall_rates[0].tolist()}
 
 
 def learner_governor_angle() -> float | None:
@@ -85,7 +99,7 @@ def learner_governor_angle() -> float | None:
 
 
 def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool,
-                  nmpc_tail: int = 80, repeats: int = 1) -> dict:
+                  nmpc_tail: int = 80, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict:
     """Tune the best-R LQ tracker on the true plant, evaluate it, behind the learner's reference governor
     (the same angle bound on the plant's linearisation) and NMPC with its R.
 
@@ -97,15 +111,16 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
     t0 = time.perf_counter()
     lq, sweep = tune_lq_tracker(plant, reference, Hr, R_grid=R_GRID, horizon=H, n_trajectories=n_eval, T=T,
                                 rng=np.random.default_rng(eval_seed), x0_std=x0_std)
-    out = {"kind": "baseline", "best_R": sweep.best_R, "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
+    out = {"kind": "baseline", "best_R": sweep.best_R, "eval_seed": eval_seed,
+           "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
            "seconds": time.perf_counter() - t0,
-           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std, repeats),
+           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds),
            "lq_grid": lq_grid(plant.linearize(), plant, reference, Hr, n_eval, T, eval_seed, x0_std)}
     angle = learner_governor_angle()
     if angle is not None:
         governed = ReferenceGovernor.for_tracker(lq, dict.fromkeys(plant.angle_indices.tolist(), angle), horizon=H)
         out[GOVERNED_NAME] = _evaluate(GOVERNED_NAME, governed, plant, reference, n_eval, T, eval_seed, x0_std,
-                                       repeats)
+                                       repeats, other_seeds)
         out[GOVERNED_NAME]["governor_angle"] = angle
     if nmpc:
         c = plant.tracking_output
@@ -124,7 +139,7 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
 
 
 def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, seconds: float, eval_seed: int,
-                 x0_std: float, options: dict, repeats: int = 1) -> dict:
+                 x0_std: float, options: dict, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict:
     """One fit of the self-tuning regulator on the double cart-pole, evaluated on the common references (and
     without its reference governor, if it has one)."""
     enable_compilation_cache()
@@ -132,11 +147,11 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
     stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
     stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
     name, T = f"learned {policy}", round(seconds / plant.dt)
-    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats)
+    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds)
     if isinstance(stc.controller, ReferenceGovernor):
         record["governor_angle"] = stc.governor_angle
         record["without_governor"] = _evaluate(name, stc.controller.controller, plant, reference, n_eval, T,
-                                               eval_seed, x0_std, repeats)
+                                               eval_seed, x0_std, repeats, other_seeds)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
             "n_data": int(stc.history[-1].n_data),
@@ -184,7 +199,7 @@ def tables(records: list[dict]) -> str:
             w = r["without_governor"]
             rows.append(f"| learned {r['policy']} without its governor | {r['seed']} | {w['mean']:.4f} | "
                         f"{w['stderr']:.4f} | {w['falls']}/{len(w['costs'])} | {w['mean'] / lq['mean']:.2f} | - | - |")
-    rows += _repeated_table(base, learned, lq)
+    rows += _robustness_table(base, learned)
     with_model_lq = [r for r in learned if "model_lq" in r]
     if with_model_lq and "lq_grid" in base:
         rows += ["", f"{LQ_NAME} trackers designed on a linear model, per R, on the same references: mean cost "
@@ -198,24 +213,33 @@ def tables(records: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def _repeated_table(base: dict, learned: list[dict], lq: dict) -> list[str]:
-    """Markdown rows of the repeated-noise evaluation (empty without one)."""
-    entries = [(f"{LQ_NAME} (R = {base['best_R']:.3g})", "-", lq), (GOVERNED_NAME, "-", base.get(GOVERNED_NAME))]
+def _robustness_table(base: dict, learned: list[dict]) -> list[str]:
+    """Markdown rows of the repeated-noise and other-reference evaluations (empty without either)."""
+    entries = [(f"{LQ_NAME} (R = {base['best_R']:.3g})", "-", base[LQ_NAME]),
+               (GOVERNED_NAME, "-", base.get(GOVERNED_NAME))]
     for r in learned:
         entries += [(f"learned {r['policy']}", r["seed"], r), (f"learned {r['policy']} without its governor",
                                                                 r["seed"], r.get("without_governor"))]
-    entries = [(name, seed, rec["repeated"]) for name, seed, rec in entries if rec and "repeated" in rec]
-    if not entries:
+    entries = [e for e in entries if e[2]]
+    first = entries[0][2]
+    if "repeated" not in first and "other_references" not in first:
         return []
-    ref = entries[0][2]["mean"]
-    rows = ["", f"The same references, {entries[0][2]['repeats']} rollouts each with independent noise (the first "
-            "as above): mean cost, falls, and the references with any fall.", "",
-            "| controller | seed | average stage cost | falls | / LQ | references with falls |",
-            "|---|---|---|---|---|---|"]
-    for name, seed, rep in entries:
-        fell = [i for i, rate in enumerate(rep["fall_rates"]) if rate > 0]
-        rows.append(f"| {name} | {seed} | {rep['mean']:.4f} | {rep['falls']}/{rep['runs']} | {rep['mean'] / ref:.2f} | "
-                    f"{', '.join(map(str, fell)) or '-'} |")
+    eval_seed = base.get("eval_seed", "main")
+    columns = ([(f"{eval_seed}, {first['repeated']['repeats']} runs", lambda rec: rec.get("repeated"))]
+               if "repeated" in first else [])
+    for seed, sets in first.get("other_references", {}).items():
+        columns.append((f"{seed}, 1 run", lambda rec, seed=seed: rec["other_references"][seed]["single"]))
+        if "repeated" in sets:
+            columns.append((f"{seed}, {sets['repeated']['repeats']} runs",
+                            lambda rec, seed=seed: rec["other_references"][seed]["repeated"]))
+    rows = ["", "Mean cost (falls / runs) per reference set (by its `--eval-seed`): the evaluation's with independent "
+            "noise per run, and other reference sets.", "",
+            "| controller | seed | " + " | ".join(name for name, _ in columns) + " |",
+            "|---|---|" + "---|" * len(columns)]
+    for name, seed, rec in entries:
+        cells = [get(rec) for _, get in columns]
+        rows.append(f"| {name} | {seed} | " + " | ".join(f"{c['mean']:.4f} ({c['falls']}/{c['runs']})" for c in cells)
+                    + " |")
     return rows
 
 
@@ -274,6 +298,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--eval-seed", type=int, default=808, help="seed of the LQ tuning and evaluation references")
     ap.add_argument("--repeats", type=int, default=1,
                     help="also evaluate every controller this many times per reference with independent noise (1: no)")
+    ap.add_argument("--other-references", type=int, nargs="*", default=[], metavar="EVAL_SEED",
+                    help="also evaluate every controller on the reference sets of these evaluation seeds")
     ap.add_argument("--jobs", type=int, default=1, help="local worker processes (1 = in this process)")
     ap.add_argument("--out", default="results/figure8")
     ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure8.json")
@@ -293,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.repeats < 1:
             ap.error(f"--repeats must be >= 1, got {args.repeats}")
         common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std,
-                  "repeats": args.repeats}
+                  "repeats": args.repeats, "other_seeds": tuple(args.other_references)}
         print("tuning the LQ baseline ...", flush=True)
         records = [baseline_task(**common, nmpc=args.nmpc, nmpc_tail=args.nmpc_tail)]
         tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options, **common}

@@ -127,7 +127,7 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     figure8 = import_baseline("figure8")
     options = '{"horizon": 0.25, "opt_maxiter": 2, "initial_seconds": 0.5, "initial_episodes": 2}'
     assert figure8.main(["--seeds", "0", "--iterations", "1", "--n-eval", "2", "--seconds", "1", "--repeats", "2",
-                         "--learner-options", options, "--out", str(tmp_path)]) == 0
+                         "--other-references", "5", "--learner-options", options, "--out", str(tmp_path)]) == 0
     records = __import__("json").loads((tmp_path / "figure8.json").read_text())["records"]
     base, fit = records
     assert base["kind"] == "baseline" and len(base["LQ H=100"]["costs"]) == 2
@@ -151,7 +151,10 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     rep = base["LQ H=100"]["repeated"]
     assert rep["runs"] == 4 and rep["repeats"] == 2 and len(rep["fall_rates"]) == 2
     assert fit["repeated"]["runs"] == fit["without_governor"]["repeated"]["runs"] == 4
-    assert "| controller | seed | average stage cost | falls | / LQ | references with falls |" in md
+    other = fit["other_references"]["5"]
+    assert other["single"]["runs"] == 2 and other["repeated"]["runs"] == 4
+    assert base["LQ H=100"]["other_references"]["5"]["single"]["runs"] == 2
+    assert "| controller | seed | 808, 2 runs | 5, 1 run | 5, 2 runs |" in md
     with pytest.raises(SystemExit):
         figure8.main(["--repeats", "0", "--out", str(tmp_path / "bad")])
 
