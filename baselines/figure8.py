@@ -65,14 +65,24 @@ def _trajectory_record(traj: Trajectory, plant: Any, S: np.ndarray) -> dict[str,
 
 
 def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int,
-              x0_std: float, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict[str, Any]:
+              x0_std: float, repeats: int = 1, other_seeds: tuple[int, ...] = (),
+              shown: int | str | None = None) -> dict[str, Any]:
     """One rollout per reference (the record); with ``repeats > 1`` also ``repeats`` per reference, and on the
-    references of each of ``other_seeds`` (drawn as ``eval_seed`` draws its own) both again."""
+    references of each of ``other_seeds`` (drawn as ``eval_seed`` draws its own) both again.
+
+    The record keeps the rollout of reference no. 0 and, as ``"shown"``, that of reference no. ``shown`` (with
+    ``"fall"``: the first this controller drops, if any).
+    """
     table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
                      x0_std=x0_std, keep_trajectories=True)
     record = {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
               "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
               "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
+    if shown == "fall":
+        shown = int(np.flatnonzero(table.fell[0])[0]) if table.falls[0] else None
+    if shown is not None:
+        record["shown"] = {"index": shown,
+                           **_trajectory_record(table.trajectories[name][shown], plant, reference.S)}
     if repeats > 1:
         record["repeated"] = _scores(controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats)
     if other_seeds:
@@ -90,6 +100,11 @@ def _scores(controller: Any, plant: Any, reference: Any, n_eval: int, T: int, ev
                      repeats=repeats)
     return {"repeats": repeats, "mean": float(table.mean[0]), "falls": int(table.falls[0]),
             "runs": int(table.fell[0].size), "fall_rates": table.fall_rates[0].tolist()}
+
+
+def shown_reference(base: dict) -> int | None:
+    """The reference whose rollouts the plot shows beside no. 0: the first the best LQ tracker drops, if any."""
+    return base[LQ_NAME].get("shown", {}).get("index")
 
 
 def learner_governor_angle() -> float | None:
@@ -114,13 +129,14 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
     out = {"kind": "baseline", "best_R": sweep.best_R, "eval_seed": eval_seed,
            "sweep": {"R": sweep.R.tolist(), "mean": sweep.mean.tolist()},
            "seconds": time.perf_counter() - t0,
-           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds),
+           LQ_NAME: _evaluate(LQ_NAME, lq, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds,
+                              shown="fall"),
            "lq_grid": lq_grid(plant.linearize(), plant, reference, Hr, n_eval, T, eval_seed, x0_std)}
     angle = learner_governor_angle()
     if angle is not None:
         governed = ReferenceGovernor.for_tracker(lq, dict.fromkeys(plant.angle_indices.tolist(), angle), horizon=H)
         out[GOVERNED_NAME] = _evaluate(GOVERNED_NAME, governed, plant, reference, n_eval, T, eval_seed, x0_std,
-                                       repeats, other_seeds)
+                                       repeats, other_seeds, shown_reference(out))
         out[GOVERNED_NAME]["governor_angle"] = angle
     if nmpc:
         c = plant.tracking_output
@@ -139,7 +155,8 @@ def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nm
 
 
 def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, seconds: float, eval_seed: int,
-                 x0_std: float, options: dict, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict:
+                 x0_std: float, options: dict, repeats: int = 1, other_seeds: tuple[int, ...] = (),
+                 shown: int | None = None) -> dict:
     """One fit of the self-tuning regulator on the double cart-pole, evaluated on the common references (and
     without its reference governor, if it has one)."""
     enable_compilation_cache()
@@ -147,11 +164,12 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
     stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
     stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
     name, T = f"learned {policy}", round(seconds / plant.dt)
-    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds)
+    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds,
+                       shown)
     if isinstance(stc.controller, ReferenceGovernor):
         record["governor_angle"] = stc.governor_angle
         record["without_governor"] = _evaluate(name, stc.controller.controller, plant, reference, n_eval, T,
-                                               eval_seed, x0_std, repeats, other_seeds)
+                                               eval_seed, x0_std, repeats, other_seeds, shown)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
             "n_data": int(stc.history[-1].n_data),
@@ -244,38 +262,50 @@ def _robustness_table(base: dict, learned: list[dict]) -> list[str]:
 
 
 def plot(records: list[dict], path: Path) -> Path:
-    """Fig. 8 style: cart position and tip distance on the first reference; the learning histories."""
+    """Fig. 8 style: cart position and tip distance on the first reference, the tip distance on the reference
+    the best LQ tracker drops (if it drops one), and the learning histories."""
     plt = _pyplot()
     base = next(r for r in records if r["kind"] == "baseline")
     learned = sorted((r for r in records if r["kind"] == "learned"), key=lambda r: (r["policy"], r["seed"]))
-    fig, axes = plt.subplots(1, 3, figsize=(18, 4.5))
+    shown = "shown" in base[LQ_NAME]
+    fig, axes = plt.subplots(1, 4 if shown else 3, figsize=(24 if shown else 18, 4.5))
     traj = base[LQ_NAME]["trajectory"]
     axes[0].plot(traj["time"], traj["r"], "k", lw=2.5, label="reference")
-    lines = [(LQ_NAME, base[LQ_NAME]["trajectory"], "--")]
+    lines = [(LQ_NAME, base[LQ_NAME], "--")]
     if NMPC_NAME in base:
-        lines.append((NMPC_NAME, base[NMPC_NAME]["trajectory"], ":"))
+        lines.append((NMPC_NAME, base[NMPC_NAME], ":"))
     if learned:
-        lines.append((f"learned {learned[0]['policy']} (seed {learned[0]['seed']})", learned[0]["trajectory"], "-"))
-    for label, tr, style in lines:
-        axes[0].plot(tr["time"], tr["x"], style, label=label)
-        axes[1].plot(tr["time"], tr["tip_distance"], style, label=label)
+        lines.append((f"learned {learned[0]['policy']} (seed {learned[0]['seed']})", learned[0], "-"))
+        if "without_governor" in learned[0]:
+            lines.append(("the same without its governor", learned[0]["without_governor"], "-."))
+    for label, rec, style in lines:
+        axes[0].plot(rec["trajectory"]["time"], rec["trajectory"]["x"], style, label=label)
+        axes[1].plot(rec["trajectory"]["time"], rec["trajectory"]["tip_distance"], style, label=label)
+        if shown and "shown" in rec:
+            axes[2].plot(rec["shown"]["time"], rec["shown"]["tip_distance"], style, label=label)
     axes[0].set(xlabel="time (s)", ylabel="cart x-position (m)",
                 title="Double cart-pole tracking a sinusoid (Hall et al. 2011, Fig. 8)")
     axes[1].set(xlabel="time (s)", ylabel="tip-to-reference distance (m)", title="Tip distance, same reference")
-    axes[1].set_yscale("log")
-    for ax in axes[:2]:
+    if shown:
+        index = base[LQ_NAME]["shown"]["index"]
+        axes[2].set(xlabel="time (s)", ylabel="tip-to-reference distance (m)",
+                    title=f"Tip distance on reference no. {index}, which {LQ_NAME} drops")
+    for ax in axes[1:-1]:
+        ax.set_yscale("log")
+    for ax in axes[:-1]:
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=8)
+    history = axes[-1]
     for r, color in zip(learned, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
         it = [h["iteration"] for h in r["history"]]
-        axes[2].plot(it, [h["realised_cost"] for h in r["history"]], "o-", color=color,
+        history.plot(it, [h["realised_cost"] for h in r["history"]], "o-", color=color,
                      label=f"{r['policy']} seed {r['seed']}: realised")
-        axes[2].plot(it, [h["predicted_cost"] for h in r["history"]], "s--", color=color, alpha=0.6,
+        history.plot(it, [h["predicted_cost"] for h in r["history"]], "s--", color=color, alpha=0.6,
                      label="predicted by the GP model")
-    axes[2].axhline(base[LQ_NAME]["mean"], color="k", ls=":", label=f"{LQ_NAME} (evaluation)")
-    axes[2].set(xlabel="iteration (0 = random inputs)", ylabel="average stage cost", ylim=(0, 1.05),
-                title="Learning history")
-    axes[2].legend(fontsize=7)
+    history.axhline(base[LQ_NAME]["mean"], color="k", ls=":", label=f"{LQ_NAME} (evaluation)")
+    history.set(xlabel="iteration (0 = random inputs)", ylabel="average stage cost", ylim=(0, 1.05),
+                title="Learning history (3 s rollouts)")
+    history.legend(fontsize=7)
     return save_figure(fig, path)
 
 
@@ -322,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
                   "repeats": args.repeats, "other_seeds": tuple(args.other_references)}
         print("tuning the LQ baseline ...", flush=True)
         records = [baseline_task(**common, nmpc=args.nmpc, nmpc_tail=args.nmpc_tail)]
-        tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options, **common}
+        tasks = [{"policy": p, "seed": s, "iterations": args.iterations, "options": options,
+                  "shown": shown_reference(records[0]), **common}
                  for p in args.policies for s in args.seeds]
         with make_executor(jobs=args.jobs) as ex:
             records += run_tasks(learned_task, tasks, ex, desc="figure 8 fits")

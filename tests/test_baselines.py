@@ -147,6 +147,11 @@ def test_figure8_runs_end_to_end_at_a_tiny_size_and_writes_its_tables_and_plot(t
     assert fit["governor_angle"] == base["LQ H=100 + governor"]["governor_angle"] == 0.06
     assert len(fit["without_governor"]["costs"]) == 2 and "without its governor | 0 |" in md
     assert "| LQ H=100 + governor (0.06 rad) |" in md
+    # the plot's third panel: every controller's rollout on the first reference the best LQ tracker drops
+    lq_fell = np.flatnonzero(base["LQ H=100"]["fell"])
+    assert ("shown" in fit) == ("shown" in fit["without_governor"]) == bool(lq_fell.size)
+    if lq_fell.size:
+        assert fit["shown"]["index"] == base["LQ H=100 + governor"]["shown"]["index"] == lq_fell[0]
     # repeated noise: two rollouts per reference for every controller
     rep = base["LQ H=100"]["repeated"]
     assert rep["runs"] == 4 and rep["repeats"] == 2 and len(rep["fall_rates"]) == 2
