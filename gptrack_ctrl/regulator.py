@@ -393,9 +393,9 @@ class SelfTuningRegulator:
         as fast as the closed loop of the model's linearisation, with the policy's small-signal law and over
         ``horizon``, keeps the input within ``u_max`` and every angle of the plant within ``±governor_angle``
         rad. A fast reference start then eases the tracker in instead of saturating it into a fall; once it
-        has caught up the governor is inactive. The learning rollouts run the governed tracker too (from the
-        last iteration's model). ``None``: no governor. ``"auto"`` (default): the plant's for the policy, 0.06 rad with the double cart-pole's
-        model-LQ learner, ``None`` otherwise.
+        has caught up the governor is inactive. The learning rollouts run the governed tracker too (on the
+        iteration's model). ``None``: no governor. ``"auto"`` (default): the plant's for the policy, 0.06 rad
+        with the double cart-pole's model-LQ learner, ``None`` otherwise.
     progress : bool
         Show progress bars.
 
