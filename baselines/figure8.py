@@ -10,9 +10,10 @@ Every controller runs on the same ``--n-eval`` references of ``--seconds`` s; a 
 
 Each (policy, seed) fit is one task of :mod:`gptrack_ctrl.sweep` (``--jobs`` local processes). Outputs in
 ``--out``: ``figure8.json`` (every record), ``figure8.md`` (the tables) and ``figure8.png`` (cart position and
-tip distance against time for the reference, LQ and learned; the learning histories). Beside them, LQ trackers
-for every R of the sweep designed on the plant's linearisation and on each fit's GP model (data only), the
-best LQ tracker behind the learner's reference governor (same angle bound, on the plant's linearisation), and
+tip distance against time for the reference, LQ and learned on reference no. 0, the tip distance on the first
+reference the best LQ tracker drops, and the learning histories). Beside them, LQ trackers for every R of the
+sweep designed on the plant's linearisation and on each fit's GP model (data only), the best LQ tracker behind
+the default learner's reference governor (its angle bound, on the plant's linearisation), and
 each learned tracker without its governor. ``--repeats K`` also runs every one of these controllers K times
 per reference with independent noise: a fall on one noise draw says little about how likely it is.
 ``--other-references S ...`` scores them on other reference sets too (those of ``--eval-seed S``).
@@ -115,8 +116,8 @@ def learner_governor_angle() -> float | None:
 
 def baseline_task(n_eval: int, seconds: float, eval_seed: int, x0_std: float, nmpc: bool,
                   nmpc_tail: int = 80, repeats: int = 1, other_seeds: tuple[int, ...] = ()) -> dict:
-    """Tune the best-R LQ tracker on the true plant, evaluate it, behind the learner's reference governor
-    (the same angle bound on the plant's linearisation) and NMPC with its R.
+    """Tune the best-R LQ tracker on the true plant, evaluate it, behind the default learner's reference
+    governor (its angle bound, on the plant's linearisation) and NMPC with its R.
 
     With ``nmpc_tail > 0`` the NMPC's terminal cost is the value matrix of the ``nmpc_tail``-step LQ law
     (same Q, R, reference) on the linearisation: 20 nonlinear steps and an LQ tail.

@@ -62,6 +62,12 @@ class ReferenceGovernor:
 
     Attributes
     ----------
+    controller, A_tr, B_tr, K, n, horizon, u_max
+        As above (``u_max`` as an array [m], or ``None``).
+    m, Hr, p, dt
+        Input dimension, preview length, reference dimension and sample period (the controller's).
+    bound_indices, bound_values : ndarray
+        The bounded states and their bounds, in index order.
     kappas : list of float
         The :math:`\\kappa_k` of every step since the last :meth:`reset`.
 
