@@ -70,10 +70,11 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did; the
 #: clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
 #: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
-#: held them, and with these settings three seeds gave 1.13-1.15 times the plant's best LQ tracker's cost,
+#: held them, and with these settings three seeds gave 1.09-1.15 times the plant's best LQ tracker's cost,
 #: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls; their tracker sits behind a
 #: reference governor that keeps the model's predicted link angles within 0.06 rad, the bound of the lowest
-#: cost on references other than the evaluation's, which holds the fast starts that saturate the LQ law)
+#: cost on references other than the evaluation's, which holds the fast starts that saturate the LQ law:
+#: 0.78-0.84 times with no falls)
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
