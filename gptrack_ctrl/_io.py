@@ -128,6 +128,13 @@ def nest(name: str, obj: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return {f"{name}.{key}": value for key, value in arrays.items()}, {"class": kind, **meta}
 
 
+def load_as(cls: Any, path: str | Path, kind: str, *args: Any) -> Any:
+    """Read a file of ``kind`` written by :func:`save` and rebuild it with ``cls._from_saved(path, arrays, meta,
+    *args)``: the body of every class's ``load``."""
+    arrays, meta = read(path, kind)
+    return cls._from_saved(resolve(path), arrays, meta, *args)
+
+
 def unnest(path: Path, name: str, arrays: dict[str, np.ndarray], meta: dict[str, Any], **kwargs: Any) -> Any:
     """Rebuild the member ``name`` written by :func:`nest` with its class's ``_from_saved(path, arrays, meta)``."""
     member = meta.get(name)

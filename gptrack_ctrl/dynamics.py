@@ -221,8 +221,7 @@ class DynamicsModel:
     @classmethod
     def load(cls, path: str | Path) -> DynamicsModel:
         """Read a model written by :meth:`save`."""
-        data, meta = _io.read(path, "DynamicsModel")
-        return cls._from_saved(_io.resolve(path), data, meta)
+        return _io.load_as(cls, path, "DynamicsModel")
 
     @classmethod
     def _from_saved(cls, path: Path, data: dict[str, np.ndarray], meta: dict[str, object]) -> DynamicsModel:

@@ -161,8 +161,7 @@ class KalmanObserver(_Observer):
     @classmethod
     def load(cls, path: str | Path) -> KalmanObserver:
         """Read an observer written by :meth:`save`."""
-        arrays, meta = _io.read(path, "KalmanObserver")
-        return cls._from_saved(_io.resolve(path), arrays, meta)
+        return _io.load_as(cls, path, "KalmanObserver")
 
     @classmethod
     def _from_saved(cls, path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> KalmanObserver:
@@ -296,8 +295,7 @@ class UnscentedObserver(_Observer):
     @classmethod
     def load(cls, path: str | Path, step: Step | None = None) -> UnscentedObserver:
         """Read an observer written by :meth:`save`; ``step`` is required unless a model was saved with it."""
-        arrays, meta = _io.read(path, "UnscentedObserver")
-        return cls._from_saved(_io.resolve(path), arrays, meta, step)
+        return _io.load_as(cls, path, "UnscentedObserver", step)
 
     @classmethod
     def _from_saved(cls, path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any],

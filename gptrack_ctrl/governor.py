@@ -211,8 +211,7 @@ class ReferenceGovernor:
     @classmethod
     def load(cls, path: str | Path) -> ReferenceGovernor:
         """Read a governor written by :meth:`save` (``path`` with or without ``.npz``)."""
-        arrays, meta = _io.read(path, "ReferenceGovernor")
-        return cls._from_saved(_io.resolve(path), arrays, meta)
+        return _io.load_as(cls, path, "ReferenceGovernor")
 
     @classmethod
     def _from_saved(cls, path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> ReferenceGovernor:

@@ -339,8 +339,7 @@ class LQTracker:
     @classmethod
     def load(cls, path: str | Path) -> LQTracker:
         """Read a tracker written by :meth:`save` (``path`` with or without ``.npz``; no pickle)."""
-        arrays, meta = _io.read(path, "LQTracker")
-        return cls._from_saved(_io.resolve(path), arrays, meta)
+        return _io.load_as(cls, path, "LQTracker")
 
     @classmethod
     def _from_saved(cls, path: Path, arrays: dict[str, np.ndarray], meta: dict[str, object]) -> LQTracker:

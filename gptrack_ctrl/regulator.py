@@ -132,8 +132,7 @@ class LearnedTracker:
     @classmethod
     def load(cls, path: str | Path) -> LearnedTracker:
         """Read a tracker written by :meth:`save` (``path`` with or without ``.npz``)."""
-        data, meta = _io.read(path, "LearnedTracker")
-        return cls._from_saved(_io.resolve(path), data, meta)
+        return _io.load_as(cls, path, "LearnedTracker")
 
     @classmethod
     def _from_saved(cls, path: Path, data: dict[str, np.ndarray], meta: dict[str, Any]) -> LearnedTracker:
