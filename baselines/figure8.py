@@ -165,12 +165,12 @@ def learned_task(policy: str, seed: int, iterations: int | None, n_eval: int, se
     stc = SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
     stc.fit(**({} if iterations is None else {"iterations": iterations}), rng=seed)
     name, T = f"learned {policy}", round(seconds / plant.dt)
-    record = _evaluate(name, stc.controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds,
-                       shown)
-    if isinstance(stc.controller, ReferenceGovernor):
+    controller = stc.controller  # built on each access (the governor linearises the model)
+    record = _evaluate(name, controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats, other_seeds, shown)
+    if isinstance(controller, ReferenceGovernor):
         record["governor_angle"] = stc.governor_angle
-        record["without_governor"] = _evaluate(name, stc.controller.controller, plant, reference, n_eval, T,
-                                               eval_seed, x0_std, repeats, other_seeds, shown)
+        record["without_governor"] = _evaluate(name, controller.controller, plant, reference, n_eval, T, eval_seed,
+                                               x0_std, repeats, other_seeds, shown)
     return {"kind": "learned", "policy": policy, "seed": seed, "fit_seconds": stc.fit_seconds,
             "interaction_seconds": sum(t.T for t in stc.rollouts) * plant.dt, "history": stc.history_dicts(),
             "n_data": int(stc.history[-1].n_data),
