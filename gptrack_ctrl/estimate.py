@@ -367,8 +367,10 @@ class OutputFeedback:
         return self.observer.x
 
     def reset(self, x0_mean: object = None) -> None:
-        """Restart the observer from its initial belief (mean ``x0_mean``, 0 when omitted)."""
+        """Restart the observer from its initial belief (mean ``x0_mean``, 0 when omitted), and the controller."""
         self.observer.reset(x0_mean)
+        if callable(getattr(self.controller, "reset", None)):
+            self.controller.reset()
 
     def __call__(self, y: object, preview: object) -> np.ndarray:
         """Input ``u`` [m] for the measurement ``y`` [n_y] and the preview [Hr, p]."""

@@ -146,6 +146,9 @@ class LQTracker:
         """
         return self.action(augmented_state(x, preview, self.n, self.p, self.Hr))
 
+    def reset(self) -> None:
+        """Nothing to forget: the law is static. Here so that every controller of the package can be reset."""
+
     # ------------------------------------------------------------------ analysis
     @property
     def K_x(self) -> np.ndarray:

@@ -120,6 +120,9 @@ class LearnedTracker:
         """Input ``u`` [m] for state ``x`` [n] and preview [Hr, p] (current sample first, or flat [Hr*p])."""
         return self.action(augmented_state(x, preview, self.n, self.p, self.Hr))
 
+    def reset(self) -> None:
+        """Nothing to forget: the policy is static. Here so that every controller of the package can be reset."""
+
     def save(self, path: str | Path) -> Path:
         """Write to ``path`` (``.npz`` appended if missing): arrays + JSON metadata, no pickle."""
         return _io.save(path, *self._saved())

@@ -57,6 +57,9 @@ class ZeroController:
     def __call__(self, x: np.ndarray, preview: np.ndarray) -> np.ndarray:
         return np.zeros(self.m)
 
+    def reset(self) -> None:
+        """Nothing to forget. Here so that every controller of the package can be reset."""
+
     def __repr__(self) -> str:
         return f"ZeroController(m={self.m}, Hr={self.Hr})"
 
@@ -148,8 +151,9 @@ def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: obje
     At step ``k`` the controller sees the measurement ``y_k = C_y x_k + v_k`` (by default the full state,
     ``C_y = I``; ``v_k ~ N(0, measurement_std^2 I)`` when ``rng`` is given, else 0) and the preview
     ``reference_samples[k : k + Hr]``; its output is clipped to ``±plant.u_max`` and applied for one sample
-    period. A controller with a ``reset()`` method (a warm-started optimiser, an output-feedback controller
-    with its state estimator) is reset before the first step.
+    period. A controller with a ``reset()`` method is reset before the first step: every controller of this
+    package has one (a no-op for the static laws; a warm-started optimiser, an output-feedback controller with
+    its state estimator and a reference governor forget their last run), and a plain function is called as is.
 
     Parameters
     ----------

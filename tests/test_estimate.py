@@ -17,7 +17,10 @@ from gptrack_ctrl import (
     LinearPolicy,
     LinearReference,
     OutputFeedback,
+    ReferenceGovernor,
+    SaturatedLinearPolicy,
     UnscentedObserver,
+    ZeroController,
     cart_position_map,
     design_lq_tracker,
     evaluate,
@@ -154,6 +157,25 @@ def cartpole_lq():
     lq = design_lq_tracker(plant.linearize(), 2, Q=np.outer(c, c), R=5e-3, reference=ref, horizon=20,
                            u_max=plant.u_max)
     return plant, ref, lq
+
+
+def test_every_controller_resets_and_output_feedback_resets_its_controller(cartpole_lq):
+    plant, ref, lq = cartpole_lq
+    rng = np.random.default_rng(5)
+    xs, previews = 0.05 * rng.standard_normal((10, 4)), 0.3 * rng.standard_normal((10, 2, 1))
+    learned = LearnedTracker(SaturatedLinearPolicy.from_lq(lq), n=4, p=1, Hr=2, dt=plant.dt)
+    for static in (lq, learned, ZeroController(Hr=2)):   # a no-op: the same law before and after
+        first = [static(x, p) for x, p in zip(xs, previews)]
+        assert static.reset() is None
+        np.testing.assert_array_equal([static(x, p) for x, p in zip(xs, previews)], first)
+    governor = ReferenceGovernor.for_tracker(lq, {2: 0.01})            # tight: the governor holds the preview back
+    ctrl = OutputFeedback(governor, KalmanObserver(plant.linearize(), C_XTHETA, measurement_std=0.01))
+    ys = xs[:, [0, 2]]
+    first = [ctrl(y, p) for y, p in zip(ys, previews)]
+    assert min(governor.kappas) < 1
+    ctrl.reset()
+    assert governor.kappas == []                                      # the governor starts from rest again
+    np.testing.assert_array_equal([ctrl(y, p) for y, p in zip(ys, previews)], first)
 
 
 def test_output_feedback_reset_really_resets(cartpole_lq):
