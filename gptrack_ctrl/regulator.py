@@ -85,6 +85,18 @@ PAPER_SETTINGS: dict[type, dict[str, Any]] = {
                          "model_lq_R": (1e-3, 1.78e-3, 3.16e-3, 5.62e-3, 1e-2, 1.78e-2, 3.16e-2, 5.62e-2, 1e-1),
                          "gp_warm_start": True, "gp_restarts": 0, "sparse_above": None, "governor_angle": 0.06})},
 }
+#: the defaults on any other plant, and where a plant's settings leave one out
+_GENERIC_SETTINGS: dict[str, Any] = {
+    "horizon": 3.0, "policy": "linear", "x0_std": 0.1, "train_noise": 1.0, "state_inputs": None, "model_lq_R": (),
+    "choose_by": "objective", "policy_search": True, "gp_restarts": 1, "gp_warm_start": False, "sparse_above": 600,
+    "iterations": 8, "governor_angle": None}
+
+
+def _settings(plant: Plant, policy: str | None) -> tuple[str, dict[str, Any]]:
+    """The policy kind and the learner's defaults for ``plant``: generic, then the plant's, then its policy's."""
+    own = PAPER_SETTINGS.get(type(plant), {})
+    policy = own.get("policy", _GENERIC_SETTINGS["policy"]) if policy is None else policy
+    return policy, {**_GENERIC_SETTINGS, **own, **own.get("per_policy", {}).get(policy, {})}
 
 
 class LearnedTracker:
@@ -444,17 +456,18 @@ class SelfTuningRegulator:
             raise TypeError(f"reference must be a LinearReference, got {type(reference).__name__}")
         if reference.n != plant.n:
             raise ValueError(f"reference.S maps to {reference.n} states, the plant has n = {plant.n}")
-        paper = PAPER_SETTINGS.get(type(plant), {"horizon": 3.0, "policy": "linear"})
-        policy = paper["policy"] if policy is None else policy
-        paper = {**paper, **paper.get("per_policy", {}).get(policy, {})}
+        policy, paper = _settings(plant, policy)
+
+        def setting(name: str, given: Any) -> Any:
+            return paper[name] if given is None else given
+
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
         if policy in _CLIPPED and plant.m != 1:
             raise ValueError(f"the {policy} policy takes one input, the plant has m = {plant.m}")
         if warm_start not in (None, "lq"):
             raise ValueError(f"warm_start must be None or 'lq', got {warm_start!r}")
-        horizon = paper["horizon"] if horizon is None else horizon
-        x0_std = paper.get("x0_std", 0.1) if x0_std is None else x0_std
+        horizon, x0_std = setting("horizon", horizon), setting("x0_std", x0_std)
         for name, val in (("horizon", horizon), ("initial_seconds", initial_seconds),
                           ("rollout_seconds", rollout_seconds), ("x0_std", x0_std)):
             if not (np.isfinite(val) and val > 0):
@@ -476,8 +489,7 @@ class SelfTuningRegulator:
             raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
-        if train_noise is None:
-            train_noise = paper.get("train_noise", 1.0)
+        train_noise = setting("train_noise", train_noise)
         noises = np.atleast_1d(np.asarray(train_noise, dtype=float))
         if noises.ndim != 1 or not noises.size or not np.all(np.isfinite(noises) & (noises > 0)):
             raise ValueError(f"train_noise must be a positive factor or a sequence of them, got {train_noise!r}")
@@ -496,9 +508,9 @@ class SelfTuningRegulator:
         if isinstance(state_inputs, str):
             if state_inputs != "auto":
                 raise ValueError(f"state_inputs must be 'auto', None or state indices, got {state_inputs!r}")
-            state_inputs = paper.get("state_inputs")
+            state_inputs = paper["state_inputs"]
         self.state_inputs = state_inputs
-        model_lq_R = paper.get("model_lq_R", ()) if model_lq_R is None else model_lq_R
+        model_lq_R = setting("model_lq_R", model_lq_R)
         self.model_lq_R = np.asarray(model_lq_R, dtype=float).ravel()
         if np.any(~np.isfinite(self.model_lq_R)) or np.any(self.model_lq_R <= 0):
             raise ValueError(f"model_lq_R must be positive input weights, got {model_lq_R!r}")
@@ -530,11 +542,11 @@ class SelfTuningRegulator:
         if robust_mode not in ("independent", "gain"):
             raise ValueError(f"robust_mode must be 'independent' or 'gain', got {robust_mode!r}")
         self.robust_mode = robust_mode
-        choose_by = paper.get("choose_by", "objective") if choose_by is None else choose_by
+        choose_by = setting("choose_by", choose_by)
         if choose_by not in ("objective", "noisy-state"):
             raise ValueError(f"choose_by must be 'objective' or 'noisy-state', got {choose_by!r}")
         self.choose_by = choose_by
-        self.policy_search = bool(paper.get("policy_search", True) if policy_search is None else policy_search)
+        self.policy_search = bool(setting("policy_search", policy_search))
         if not self.policy_search and (not self.model_lq_R.size or policy not in _CLIPPED):
             raise ValueError("policy_search=False chooses among the model-LQ designs: it needs model_lq_R and a "
                              f"clipped policy (one of {sorted(_CLIPPED)}), got model_lq_R={model_lq_R!r}, "
@@ -547,24 +559,23 @@ class SelfTuningRegulator:
                              f"initial_seconds = {initial_seconds}")
         self.rollout_steps = max(1, round(rollout_seconds / plant.dt))
         self.x0_std = float(x0_std)
-        self.gp_restarts = positive_int("gp_restarts", paper.get("gp_restarts", 1) if gp_restarts is None else
-                                        gp_restarts, minimum=0)
-        self.gp_warm_start = bool(paper.get("gp_warm_start", False) if gp_warm_start is None else gp_warm_start)
+        self.gp_restarts = positive_int("gp_restarts", setting("gp_restarts", gp_restarts), minimum=0)
+        self.gp_warm_start = bool(setting("gp_warm_start", gp_warm_start))
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
         self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
         if isinstance(sparse_above, str):
             if sparse_above != "auto":
                 raise ValueError(f"sparse_above must be 'auto', None or a number of pairs, got {sparse_above!r}")
-            sparse_above = paper.get("sparse_above", 600)
+            sparse_above = paper["sparse_above"]
         self.sparse_above = None if sparse_above is None else positive_int("sparse_above", sparse_above)
-        self.default_iterations = int(paper.get("iterations", 8))
+        self.default_iterations = int(paper["iterations"])
         self.n_inducing = positive_int("n_inducing", n_inducing)
         self.optimize_inducing = bool(optimize_inducing)
         if isinstance(governor_angle, str):
             if governor_angle != "auto":
                 raise ValueError(f"governor_angle must be 'auto', None or an angle in rad, got {governor_angle!r}")
-            governor_angle = paper.get("governor_angle")
+            governor_angle = paper["governor_angle"]
         self.governor_angle = None if governor_angle is None else float(positive_std("governor_angle",
                                                                                       governor_angle, 1)[0])
         self.progress = bool(progress)
