@@ -48,7 +48,7 @@ from gptrack_ctrl.lq import design_lq_tracker, tune_lq_tracker
 from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, save_figure
 from gptrack_ctrl.regulator import POLICIES, SelfTuningRegulator
-from gptrack_ctrl.simulate import TipCost, Trajectory, evaluate
+from gptrack_ctrl.simulate import EvaluationTable, TipCost, Trajectory, evaluate
 from gptrack_ctrl.sweep import make_executor, run_tasks
 
 LQ_HORIZON_SECONDS = 5.0
@@ -69,13 +69,15 @@ def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: in
               x0_std: float, repeats: int = 1, other_seeds: tuple[int, ...] = (),
               shown: int | str | None = None) -> dict[str, Any]:
     """One rollout per reference (the record); with ``repeats > 1`` also ``repeats`` per reference, and on the
-    references of each of ``other_seeds`` (drawn as ``eval_seed`` draws its own) both again.
+    references of each of ``other_seeds`` (drawn as ``eval_seed`` draws its own) both again. The single
+    evaluation is the first rollout of each reference's ``repeats``, so no rollout runs twice.
 
     The record keeps the rollout of reference no. 0 and, as ``"shown"``, that of reference no. ``shown`` (with
     ``"fall"``: the first this controller drops, if any).
     """
-    table = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
-                     x0_std=x0_std, keep_trajectories=True)
+    repeated = evaluate({name: controller}, plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1),
+                        x0_std=x0_std, keep_trajectories=True, repeats=repeats)
+    table = repeated.first_runs()
     record = {"mean": float(table.mean[0]), "stderr": float(table.stderr[0]), "falls": int(table.falls[0]),
               "costs": table.costs[0].tolist(), "fell": table.fell[0].tolist(),
               "trajectory": _trajectory_record(table.trajectories[name][0], plant, reference.S)}
@@ -85,21 +87,20 @@ def _evaluate(name: str, controller: Any, plant: Any, reference: Any, n_eval: in
         record["shown"] = {"index": shown,
                            **_trajectory_record(table.trajectories[name][shown], plant, reference.S)}
     if repeats > 1:
-        record["repeated"] = _scores(controller, plant, reference, n_eval, T, eval_seed, x0_std, repeats)
+        record["repeated"] = _scores(repeated)
     if other_seeds:
-        record["other_references"] = {
-            str(seed): {"single": _scores(controller, plant, reference, n_eval, T, seed, x0_std, 1),
-                        **({"repeated": _scores(controller, plant, reference, n_eval, T, seed, x0_std, repeats)}
-                           if repeats > 1 else {})} for seed in other_seeds}
+        record["other_references"] = {}
+        for seed in other_seeds:
+            other = evaluate([controller], plant, reference, n_eval, T, np.random.default_rng(seed + 1),
+                             x0_std=x0_std, repeats=repeats)
+            record["other_references"][str(seed)] = {"single": _scores(other.first_runs()),
+                                                     **({"repeated": _scores(other)} if repeats > 1 else {})}
     return record
 
 
-def _scores(controller: Any, plant: Any, reference: Any, n_eval: int, T: int, eval_seed: int, x0_std: float,
-            repeats: int) -> dict[str, Any]:
-    """Mean cost, falls and per-reference fall rates of ``repeats`` rollouts per reference of ``eval_seed``."""
-    table = evaluate([controller], plant, reference, n_eval, T, np.random.default_rng(eval_seed + 1), x0_std=x0_std,
-                     repeats=repeats)
-    return {"repeats": repeats, "mean": float(table.mean[0]), "falls": int(table.falls[0]),
+def _scores(table: EvaluationTable) -> dict[str, Any]:
+    """Mean cost, falls and per-reference fall rates of the one controller of ``table``."""
+    return {"repeats": table.repeats, "mean": float(table.mean[0]), "falls": int(table.falls[0]),
             "runs": int(table.fell[0].size), "fall_rates": table.fall_rates[0].tolist()}
 
 

@@ -271,6 +271,11 @@ class EvaluationTable:
         """
         return self.fell.reshape(len(self.names), -1, self.repeats).mean(axis=2)
 
+    def first_runs(self) -> EvaluationTable:
+        """The table of the first rollout of every reference: the single evaluation (``repeats=1``) itself."""
+        return EvaluationTable(self.names, self.costs[:, :: self.repeats], self.T, self.fell[:, :: self.repeats],
+                               {name: runs[:: self.repeats] for name, runs in self.trajectories.items()})
+
     def __getitem__(self, name: str) -> float:
         return float(self.mean[self.names.index(name)])
 

@@ -133,6 +133,15 @@ def test_evaluate_repeats_each_reference_with_the_evaluations_noise_first(setup)
     per_reference = runs.mean(axis=2)                                     # std. error over the references
     np.testing.assert_allclose(table.stderr, per_reference.std(axis=1, ddof=1) / np.sqrt(3))
     np.testing.assert_array_equal(once.fall_rates, once.fell.astype(float))
+    first = table.first_runs()                                            # the single evaluation, as a table
+    assert first.repeats == 1 and first.names == once.names
+    np.testing.assert_array_equal(first.costs, once.costs)
+    np.testing.assert_array_equal(first.fell, once.fell)
+    np.testing.assert_array_equal(first.stderr, once.stderr)
+    for name in ctrls:
+        assert len(first.trajectories[name]) == 3
+        for kept, single in zip(first.trajectories[name], once.trajectories[name]):
+            np.testing.assert_array_equal(kept.x, single.x)
     with pytest.raises(ValueError, match="repeats"):
         evaluate(ctrls, plant, ref, 3, 40, np.random.default_rng(4), repeats=0)
 
