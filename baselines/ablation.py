@@ -91,6 +91,13 @@ VARIANTS: dict[str, dict] = {
                                                                  "train_noise": [1.25, 1.5], "horizon": 4.5},
     "nested default (4.5 s), reference speeds x1 and x2": {"policy": "nested-saturated", "nested_c": 1.0,
                                                             "train_noise": [1.0, 2.0], "horizon": 4.5},
+    # one change each from the two-speed default
+    "two-speed default, rest + stationary starts": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                    "train_noise": [1.0, 1.5], "horizon": 4.5,
+                                                    "train_start": "mixture"},
+    "two-speed default, rest at x1 + stationary at x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
+                                                           "train_noise": [1.0, 1.5], "horizon": 4.5,
+                                                           "train_start": ["rest", "stationary"]},
 }
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -281,10 +282,13 @@ class SelfTuningRegulator:
     x0_std : float, optional
         Std of the initial state (about upright), for the rollouts and the initial belief; 0.1 by default, 0.03
         on the double cart-pole.
-    train_start : {"stationary", "rest", "mixture"}
+    train_start : {"stationary", "rest", "mixture"} or sequence of them
         Law of the training references and of the preview in the start belief: the stationary law (default),
         the reference's own initial law, or an equal mixture of the two (rollouts alternate, and the expected
-        cost is averaged over both start beliefs). References without a stationary law use their own.
+        cost is averaged over both start beliefs). One law applies to every ``train_noise`` factor; a sequence
+        gives one law per factor (``["rest", "stationary"]`` with ``train_noise=(1.0, 1.5)``: the class's
+        references from rest, the faster ones from the stationary law). References without a stationary law
+        use their own.
     train_spread : float
         Scale of the standard deviation of the stationary law used for training, ``r_0 ~ N(0, s^2 Sigma)``.
     train_noise : float or sequence of float, optional
@@ -438,8 +442,9 @@ class SelfTuningRegulator:
     def __init__(self, plant: Plant, reference: LinearReference, Hr: int, *, policy: str | None = None,
                  horizon: float | None = None, cost: Any = "tip", sigma_c: float = 0.25,
                  initial_seconds: float = 6.0, initial_episodes: int = 8, rollout_seconds: float = 3.0,
-                 warm_start: str | None = None, x0_std: float | None = None, train_start: str = "stationary",
-                 train_spread: float = 1.0, train_noise: float | None = None,
+                 warm_start: str | None = None, x0_std: float | None = None,
+                 train_start: str | Sequence[str] = "stationary", train_spread: float = 1.0,
+                 train_noise: float | Sequence[float] | None = None,
                  state_inputs: Any = "auto", model_lq_R: Any = None, nested_c: float | None = None,
                  observation_noise: Any = "none",
                  input_weight: float = 0.0, model_ensemble: float = 0.0, ensemble_states: Any = "auto",
@@ -485,8 +490,10 @@ class SelfTuningRegulator:
         self._score = default_cost(plant, reference.S, sigma_c)  # realised cost: what evaluate() scores
         if self.cost.dim != self.q:
             raise ValueError(f"cost acts on {self.cost.dim} variables, the augmented state has q = {self.q}")
-        if train_start not in ("stationary", "rest", "mixture"):
-            raise ValueError(f"train_start must be 'stationary', 'rest' or 'mixture', got {train_start!r}")
+        starts = (train_start,) if isinstance(train_start, str) else tuple(train_start)
+        if not starts or any(start not in ("stationary", "rest", "mixture") for start in starts):
+            raise ValueError("train_start must be 'stationary', 'rest' or 'mixture', or a sequence of them (one per "
+                             f"train_noise factor), got {train_start!r}")
         if not (np.isfinite(train_spread) and train_spread > 0):
             raise ValueError(f"train_spread must be positive, got {train_spread}")
         train_noise = setting("train_noise", train_noise)
@@ -494,13 +501,16 @@ class SelfTuningRegulator:
         if noises.ndim != 1 or not noises.size or not np.all(np.isfinite(noises) & (noises > 0)):
             raise ValueError(f"train_noise must be a positive factor or a sequence of them, got {train_noise!r}")
         self.train_noise = float(noises[0]) if np.ndim(train_noise) == 0 else tuple(float(f) for f in noises)
+        if len(starts) > 1 and len(starts) != noises.size:
+            raise ValueError(f"a sequence of train_start laws needs one per train_noise factor: got {len(starts)} "
+                             f"laws for {noises.size} factors")
         stationary = None if reference.stationary_cov() is None else reference.stationary(train_spread)
         if stationary is None:
-            train_start = "rest"  # no stationary law: the reference's own initial law is the training law
-        self.train_start = train_start
-        self.train_references = [ref.with_noise(f) for f in noises for ref in
-                                 {"rest": [reference], "stationary": [stationary],
-                                  "mixture": [reference, stationary]}[train_start]]
+            starts = ("rest",)  # no stationary law: the reference's own initial law is the training law
+        self.train_start = starts[0] if isinstance(train_start, str) or stationary is None else starts
+        laws = {"rest": [reference], "stationary": [stationary], "mixture": [reference, stationary]}
+        pairs = zip(noises, starts) if len(starts) > 1 else ((f, starts[0]) for f in noises)
+        self.train_references = [ref.with_noise(f) for f, start in pairs for ref in laws[start]]
         self.model_reference = self.train_references[0]  # the filter the belief propagation predicts with
         # one filter per start belief when the training laws differ in their noise, else the one filter
         self._propagation_reference = self.train_references if np.unique(noises).size > 1 else \

@@ -152,8 +152,18 @@ def test_training_law_and_start_belief(problem, fitted):
     rest = SelfTuningRegulator(plant, ref, 1, train_start="rest", state_inputs=None, progress=False)
     np.testing.assert_array_equal(rest.initial_belief()[1][:, 4, 4], 0.0)
     assert rest.state_inputs is None
+    # one law per speed: the class's references from rest, the faster ones from the stationary law
+    paired = SelfTuningRegulator(plant, ref, 2, train_start=["rest", "stationary"], progress=False)
+    assert paired.train_start == ("rest", "stationary") and paired.train_noise == (1.0, 1.5)
+    np.testing.assert_allclose([r.B_f for r in paired.train_references], [ref.B_f, 1.5 * ref.B_f])
+    mean, cov = paired.initial_belief()
+    assert mean.shape == (2, 6) and cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    with pytest.raises(ValueError, match="one per train_noise factor"):
+        SelfTuningRegulator(plant, ref, 1, train_start=["rest", "stationary", "rest"])
     with pytest.raises(ValueError, match="train_start must be"):
         SelfTuningRegulator(plant, ref, 1, train_start="random")
+    with pytest.raises(ValueError, match="train_start must be"):
+        SelfTuningRegulator(plant, ref, 1, train_start=["rest", "random"])
     with pytest.raises(ValueError, match="initial_episodes"):
         SelfTuningRegulator(plant, ref, 1, initial_episodes=50)
     with pytest.raises(ValueError, match="state_inputs must be"):
