@@ -509,8 +509,8 @@ class SelfTuningRegulator:
             starts = ("rest",)  # no stationary law: the reference's own initial law is the training law
         self.train_start = starts[0] if isinstance(train_start, str) or stationary is None else starts
         laws = {"rest": [reference], "stationary": [stationary], "mixture": [reference, stationary]}
-        pairs = zip(noises, starts) if len(starts) > 1 else ((f, starts[0]) for f in noises)
-        self.train_references = [ref.with_noise(f) for f, start in pairs for ref in laws[start]]
+        per_factor = starts if len(starts) > 1 else starts * noises.size
+        self.train_references = [ref.with_noise(f) for f, start in zip(noises, per_factor) for ref in laws[start]]
         self.model_reference = self.train_references[0]  # the filter the belief propagation predicts with
         # one filter per start belief when the training laws differ in their noise, else the one filter
         self._propagation_reference = self.train_references if np.unique(noises).size > 1 else \
