@@ -98,6 +98,13 @@ VARIANTS: dict[str, dict] = {
     "two-speed default, rest at x1 + stationary at x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
                                                            "train_noise": [1.0, 1.5], "horizon": 4.5,
                                                            "train_start": ["rest", "stationary"]},
+    # one change each from the rest + stationary law
+    "rest + stationary law, cost width 0.18": {"policy": "nested-saturated", "nested_c": 1.0,
+                                               "train_noise": [1.0, 1.5], "horizon": 4.5,
+                                               "train_start": ["rest", "stationary"], "sigma_c": 0.18},
+    "rest + stationary law, horizon 6 s": {"policy": "nested-saturated", "nested_c": 1.0,
+                                           "train_noise": [1.0, 1.5], "horizon": 6.0,
+                                           "train_start": ["rest", "stationary"]},
 }
 
 

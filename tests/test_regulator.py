@@ -4,7 +4,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from gptrack_ctrl import regulator
 from gptrack_ctrl.lq import LQTracker, design_lq_tracker
+from gptrack_ctrl.optimize import optimize_from_starts
 from gptrack_ctrl.plants import CartPole, DoubleCartPole, Plant
 from gptrack_ctrl.policies import NestedQuadraticPolicy, NestedSaturatedPolicy, SaturatedLinearPolicy
 from gptrack_ctrl.propagate import long_term_cost
@@ -140,10 +142,17 @@ def test_random_inputs_come_as_short_episodes_from_near_upright(fitted):
 
 def test_training_law_and_start_belief(problem, fitted):
     plant, ref = problem
-    assert fitted.train_start == "stationary" and fitted.state_inputs == (1, 2, 3)
+    # by default the class's references from rest, the 1.5 times faster ones from the stationary law
+    assert fitted.train_start == ("rest", "stationary") and fitted.train_noise == (1.0, 1.5)
+    assert fitted.state_inputs == (1, 2, 3)
     mean, cov = fitted.initial_belief()  # one start belief per training reference speed
     assert mean.shape == (2, 5) and cov.shape == (2, 5, 5) and len(fitted.train_references) == 2
-    np.testing.assert_allclose(cov[:, 4, 4], plant.l**2)  # preview from the stationary law
+    assert cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    np.testing.assert_allclose([r.B_f for r in fitted.train_references], [ref.B_f, 1.5 * ref.B_f])
+    own_speeds = SelfTuningRegulator(plant, ref, 1, train_noise=(1.0, 1.5), progress=False)
+    assert own_speeds.train_start == "stationary"  # the default law goes with the default speeds only
+    np.testing.assert_allclose(own_speeds.initial_belief()[1][:, 4, 4], plant.l**2)
+    assert SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False).train_start == "stationary"
     mix = SelfTuningRegulator(plant, ref, 2, train_start="mixture", progress=False)
     mean, cov = mix.initial_belief()
     assert mean.shape == (4, 6) and cov.shape == (4, 6, 6)  # rest and stationary, for each of the two speeds
@@ -152,12 +161,13 @@ def test_training_law_and_start_belief(problem, fitted):
     rest = SelfTuningRegulator(plant, ref, 1, train_start="rest", state_inputs=None, progress=False)
     np.testing.assert_array_equal(rest.initial_belief()[1][:, 4, 4], 0.0)
     assert rest.state_inputs is None
-    # one law per speed: the class's references from rest, the faster ones from the stationary law
-    paired = SelfTuningRegulator(plant, ref, 2, train_start=["rest", "stationary"], progress=False)
-    assert paired.train_start == ("rest", "stationary") and paired.train_noise == (1.0, 1.5)
-    np.testing.assert_allclose([r.B_f for r in paired.train_references], [ref.B_f, 1.5 * ref.B_f])
+    # one law per speed, in the order of the speeds
+    paired = SelfTuningRegulator(plant, ref, 2, train_start=["stationary", "rest"], train_noise=(1.0, 2.0),
+                                 progress=False)
+    assert paired.train_start == ("stationary", "rest") and paired.train_noise == (1.0, 2.0)
+    np.testing.assert_allclose([r.B_f for r in paired.train_references], [ref.B_f, 2.0 * ref.B_f])
     mean, cov = paired.initial_belief()
-    assert mean.shape == (2, 6) and cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    assert mean.shape == (2, 6) and cov[0, 4, 4] == pytest.approx(plant.l**2) and cov[1, 4, 4] == 0.0
     with pytest.raises(ValueError, match="one per train_noise factor"):
         SelfTuningRegulator(plant, ref, 1, train_start=["rest", "stationary", "rest"])
     with pytest.raises(ValueError, match="train_start must be"):
@@ -282,7 +292,7 @@ def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     assert len(stc.model_lq_policies()) == 3
 
 
-def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted):
+def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted, monkeypatch):
     plant, ref = problem
     with pytest.raises(ValueError, match="choose_by"):
         SelfTuningRegulator(plant, ref, 1, choose_by="realised")
@@ -295,18 +305,27 @@ def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted):
     mean0, cov0 = by_noise.initial_belief()
     searched, chosen = by_objective._improve(mean0, cov0, np.random.default_rng(0))
     assert chosen == "search"
+    searches = []  # every search result of the noisy-state choice, not only the one its objective ranks first
+
+    def recorded(*args, **kwargs):
+        results = optimize_from_starts(*args, **kwargs)
+        searches.extend(results)
+        return results
+
+    monkeypatch.setattr(regulator, "optimize_from_starts", recorded)
     result, chosen = by_noise._improve(mean0, cov0, np.random.default_rng(0))
+    assert len(searches) == 2 and min(r.value for r in searches) == searched.value  # the same searches
 
     def noisy(policy):
         return long_term_cost(policy, fitted.model, by_noise._propagation_reference, by_noise.cost, mean0, cov0,
                               by_noise.H, obs_noise_var=fitted.model.noise_var)
 
     designs = dict(zip([f"model-LQ R={r:.3g}" for r in R], by_noise.model_lq_policies()))
-    pool = [searched.policy, *designs.values()]                    # the same search: the same rng and starts
+    pool = [r.policy for r in searches] + list(designs.values())
     assert noisy(result.policy) == pytest.approx(min(noisy(p) for p in pool), rel=1e-12)
     if chosen == "search":
-        np.testing.assert_array_equal(result.policy.params, searched.policy.params)
-        assert result.value == searched.value
+        (found,) = [r for r in searches if np.array_equal(r.policy.params, result.policy.params)]
+        assert result.value == found.value
     else:                                                          # a design, with its own search-objective value
         np.testing.assert_array_equal(result.policy.params, designs[chosen].params)
         assert result.value == pytest.approx(long_term_cost(designs[chosen], fitted.model,
