@@ -142,17 +142,10 @@ def test_random_inputs_come_as_short_episodes_from_near_upright(fitted):
 
 def test_training_law_and_start_belief(problem, fitted):
     plant, ref = problem
-    # by default the class's references from rest, the 1.5 times faster ones from the stationary law
-    assert fitted.train_start == ("rest", "stationary") and fitted.train_noise == (1.0, 1.5)
-    assert fitted.state_inputs == (1, 2, 3)
+    assert fitted.train_start == "stationary" and fitted.state_inputs == (1, 2, 3)
     mean, cov = fitted.initial_belief()  # one start belief per training reference speed
     assert mean.shape == (2, 5) and cov.shape == (2, 5, 5) and len(fitted.train_references) == 2
-    assert cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
-    np.testing.assert_allclose([r.B_f for r in fitted.train_references], [ref.B_f, 1.5 * ref.B_f])
-    own_speeds = SelfTuningRegulator(plant, ref, 1, train_noise=(1.0, 1.5), progress=False)
-    assert own_speeds.train_start == "stationary"  # the default law goes with the default speeds only
-    np.testing.assert_allclose(own_speeds.initial_belief()[1][:, 4, 4], plant.l**2)
-    assert SelfTuningRegulator(plant, ref, 1, policy="saturated", progress=False).train_start == "stationary"
+    np.testing.assert_allclose(cov[:, 4, 4], plant.l**2)  # preview from the stationary law
     mix = SelfTuningRegulator(plant, ref, 2, train_start="mixture", progress=False)
     mean, cov = mix.initial_belief()
     assert mean.shape == (4, 6) and cov.shape == (4, 6, 6)  # rest and stationary, for each of the two speeds
@@ -161,13 +154,19 @@ def test_training_law_and_start_belief(problem, fitted):
     rest = SelfTuningRegulator(plant, ref, 1, train_start="rest", state_inputs=None, progress=False)
     np.testing.assert_array_equal(rest.initial_belief()[1][:, 4, 4], 0.0)
     assert rest.state_inputs is None
-    # one law per speed, in the order of the speeds
-    paired = SelfTuningRegulator(plant, ref, 2, train_start=["stationary", "rest"], train_noise=(1.0, 2.0),
-                                 progress=False)
-    assert paired.train_start == ("stationary", "rest") and paired.train_noise == (1.0, 2.0)
-    np.testing.assert_allclose([r.B_f for r in paired.train_references], [ref.B_f, 2.0 * ref.B_f])
+    # one law per speed, in the order of the speeds: the class's references from rest, the faster ones from the
+    # stationary law, and the other way round
+    paired = SelfTuningRegulator(plant, ref, 2, train_start=["rest", "stationary"], progress=False)
+    assert paired.train_start == ("rest", "stationary") and paired.train_noise == (1.0, 1.5)
+    np.testing.assert_allclose([r.B_f for r in paired.train_references], [ref.B_f, 1.5 * ref.B_f])
     mean, cov = paired.initial_belief()
-    assert mean.shape == (2, 6) and cov[0, 4, 4] == pytest.approx(plant.l**2) and cov[1, 4, 4] == 0.0
+    assert mean.shape == (2, 6) and cov[0, 4, 4] == 0.0 and cov[1, 4, 4] == pytest.approx(plant.l**2)
+    swapped = SelfTuningRegulator(plant, ref, 2, train_start=["stationary", "rest"], train_noise=(1.0, 2.0),
+                                  progress=False)
+    assert swapped.train_start == ("stationary", "rest") and swapped.train_noise == (1.0, 2.0)
+    np.testing.assert_allclose([r.B_f for r in swapped.train_references], [ref.B_f, 2.0 * ref.B_f])
+    mean, cov = swapped.initial_belief()
+    assert cov[0, 4, 4] == pytest.approx(plant.l**2) and cov[1, 4, 4] == 0.0
     with pytest.raises(ValueError, match="one per train_noise factor"):
         SelfTuningRegulator(plant, ref, 1, train_start=["rest", "stationary", "rest"])
     with pytest.raises(ValueError, match="train_start must be"):
