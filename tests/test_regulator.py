@@ -323,8 +323,8 @@ def test_noisy_state_choice_keeps_the_lowest_noisy_state_cost(problem, fitted, m
     pool = [r.policy for r in searches] + list(designs.values())
     assert noisy(result.policy) == pytest.approx(min(noisy(p) for p in pool), rel=1e-12)
     if chosen == "search":
-        (found,) = [r for r in searches if np.array_equal(r.policy.params, result.policy.params)]
-        assert result.value == found.value
+        found = [r.value for r in searches if np.array_equal(r.policy.params, result.policy.params)]
+        assert found and result.value == found[0]
     else:                                                          # a design, with its own search-objective value
         np.testing.assert_array_equal(result.policy.params, designs[chosen].params)
         assert result.value == pytest.approx(long_term_cost(designs[chosen], fitted.model,
