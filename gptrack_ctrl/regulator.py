@@ -600,7 +600,8 @@ class SelfTuningRegulator:
         """Start belief(s) of the policy search over ``x_tr``.
 
         ``x ~ N(0, x0_std^2 I)`` and the preview from the law of each training reference: ``mean`` [q] and
-        ``cov`` [q, q] for one, ``[B, q]`` and ``[B, q, q]`` for the ``"mixture"`` (rest and stationary).
+        ``cov`` [q, q] for one, ``[B, q]`` and ``[B, q, q]`` for ``B`` training references (the ``"mixture"``'s
+        rest and stationary laws, several ``train_noise`` speeds, or one ``train_start`` law per speed).
         """
         n, means, covs = self.plant.n, [], []
         for ref in self.train_references:
