@@ -98,6 +98,9 @@ VARIANTS: dict[str, dict] = {
     "two-speed default, rest at x1 + stationary at x1.5": {"policy": "nested-saturated", "nested_c": 1.0,
                                                            "train_noise": [1.0, 1.5], "horizon": 4.5,
                                                            "train_start": ["rest", "stationary"]},
+    "two-speed default, searches to the end": {"policy": "nested-saturated", "nested_c": 1.0,
+                                               "train_noise": [1.0, 1.5], "horizon": 4.5, "opt_stall": None,
+                                               "opt_give_up": None},
     # one change each from the rest + stationary law
     "rest + stationary law, cost width 0.18": {"policy": "nested-saturated", "nested_c": 1.0,
                                                "train_noise": [1.0, 1.5], "horizon": 4.5,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -14,7 +14,7 @@ import numpy as np
 import scipy.optimize
 from tqdm.auto import tqdm
 
-from ._checks import check_rng, nonnegative_float, positive_int
+from ._checks import as_array, check_rng, nonnegative_float, positive_int
 from ._numpy_api import float64
 from .costs import StageCost
 from .policies import Policy
@@ -39,7 +39,9 @@ class OptimizationResult:
     initial_value : float
         Expected cost (robust cost with ``perturbations``) of the initial policy.
     runs : list of dict
-        Per start: ``start`` value, final ``value``, ``nit``, ``message``, ``success``.
+        Per run: ``start`` (0 for the given start, then the restarts), final ``value``, iterations ``nit``,
+        evaluations ``nfev``, ``message`` (L-BFGS-B's, or why ``stall`` or ``give_up`` ended it) and
+        ``success`` (L-BFGS-B's, true as well for a run ended by ``stall`` or ``give_up``).
     seconds : float
         Wall time.
     """
@@ -66,12 +68,65 @@ def ensemble_costs(policy: Policy, model: Any,
             for d in rows]
 
 
+def search_objective(policy: Policy, model: Any, reference: LinearReference | Sequence[LinearReference],
+                     cost: StageCost, mean0: object, cov0: object, H: int, *, perturbations: object = None,
+                     obs_noise_var: object = None, input_weight: float = 0.0, delta_scales: object = None
+                     ) -> Callable[[np.ndarray, bool], Any]:
+    """The objective :func:`optimize_policy` minimises, as ``objective(theta, grad)``: the expected H-step cost
+    of ``policy.with_params(theta)`` (a float), or with ``grad`` its ``(value, gradient)``; the arguments as for
+    :func:`optimize_policy`.
+
+    Raises
+    ------
+    ValueError
+        If ``perturbations`` is not finite [P, n_params] or ``delta_scales`` not finite and non-negative [S, n].
+    """
+    size = policy.params.size
+    scales = np.ones((1, size))  # theta_i = theta * scales[i]; row 0 is the nominal
+    if perturbations is not None:
+        eps = np.asarray(perturbations, dtype=float)
+        if eps.ndim != 2 or eps.shape[1] != size or not np.all(np.isfinite(eps)):
+            raise ValueError(f"perturbations must be finite [P, {size}], got shape {list(eps.shape)}")
+        scales = np.vstack([scales, 1.0 + eps])
+    if delta_scales is not None:
+        d = np.asarray(delta_scales, dtype=float)
+        if d.ndim != 2 or not d.shape[0] or not np.all(np.isfinite(d)) or np.any(d < 0):
+            raise ValueError(f"delta_scales must be finite, non-negative [S, n], got {delta_scales!r}")
+        delta_scales = d
+
+    def objective(theta: np.ndarray, grad: bool) -> float | tuple[float, np.ndarray]:
+        """Mean of the expected costs (and gradients) over the nominal and perturbed parameters and over the
+        models of the ensemble."""
+        values, grads = [], []
+        for scale in scales:
+            for out in ensemble_costs(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
+                                      delta_scales, grad=grad, obs_noise_var=obs_noise_var,
+                                      input_weight=input_weight):
+                values.append(out[0] if grad else out)
+                if grad:
+                    grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)
+        value = float(np.mean(values))
+        return (value, np.mean(grads, axis=0)) if grad else value
+
+    return objective
+
+
+def stop_rule(name: str, rule: object, check: Callable[[str, object], float]) -> tuple[int, float]:
+    """``(evaluations, number)`` of a ``stall`` or ``give_up`` rule, ``(0, 0.0)`` for ``None``."""
+    if rule is None:
+        return 0, 0.0
+    if not isinstance(rule, Sequence) or isinstance(rule, str) or len(rule) != 2:
+        raise ValueError(f"{name} must be None or a pair (evaluations, number), got {rule!r}")
+    return positive_int(f"{name}[0]", rule[0]), check(f"{name}[1]", rule[1])
+
+
 def optimize_policy(policy: Policy, model: Any,
                     reference: LinearReference | Sequence[LinearReference], cost: StageCost,
                     mean0: object, cov0: object, H: int, *, maxiter: int = 150, restarts: int = 1,
                     restart_scale: float = 0.3, rng: np.random.Generator | None = None,
                     perturbations: object = None, obs_noise_var: object = None, input_weight: float = 0.0,
-                    delta_scales: object = None, progress: bool | str = False) -> OptimizationResult:
+                    delta_scales: object = None, stall: tuple[int, float] | None = None,
+                    give_up: tuple[int, float] | None = None, progress: bool | str = False) -> OptimizationResult:
     """Minimise :func:`~gptrack_ctrl.propagate.long_term_cost` over the policy parameters.
 
     With ``perturbations`` ``eps`` [P, n_params] the objective is the perturbation-robust cost
@@ -86,6 +141,13 @@ def optimize_policy(policy: Policy, model: Any,
     ``restart_scale * (|theta| + 0.1) * N(0, 1)`` (``rng`` required when ``restarts > 0``). The lowest cost
     over all runs wins. A run that fails (non-finite values, optimiser error) is reported with a
     :class:`PolicyOptimizationWarning`, never returned as a result.
+
+    A run ends at ``maxiter`` iterations or at L-BFGS-B's own convergence test, and earlier with ``stall`` or
+    ``give_up``; both count the run's evaluations and are checked after each iteration, so the result stays
+    deterministic. ``stall=(w, tol)``: the run ends once its best value improved by less than
+    ``tol * |best|`` over its last ``w`` evaluations (a search that has found its minimum to within
+    ``tol`` and only creeps along a flat valley). ``give_up=(k, bar)``: the run ends after ``k`` evaluations if
+    its best value is still above ``bar`` (a second start that has not even reached the first start's cost).
 
     Parameters
     ----------
@@ -112,6 +174,10 @@ def optimize_policy(policy: Policy, model: Any,
     delta_scales : array_like [S, n], optional
         Increment scales of the model ensemble; ``None`` (default): the GP alone. ``value`` and
         ``initial_value`` are then ensemble means.
+    stall : (int, float), optional
+        ``(evaluations, relative tolerance)`` of the stall test above; ``None`` (default): none.
+    give_up : (int, float), optional
+        ``(evaluations, value)`` of the give-up test above; ``None`` (default): none.
     progress : bool or str
         Show a progress bar over function evaluations; a string is its label (default "policy search").
 
@@ -122,9 +188,12 @@ def optimize_policy(policy: Policy, model: Any,
     Raises
     ------
     ValueError
-        If the cost has no finite ``upper_bound`` (a failed evaluation is scored above any reachable value).
+        If the cost has no finite ``upper_bound`` (a failed evaluation is scored above any reachable value), or
+        ``stall`` or ``give_up`` is malformed.
     """
     maxiter = positive_int("maxiter", maxiter)
+    stall_w, stall_tol = stop_rule("stall", stall, nonnegative_float)
+    give_up_k, give_up_bar = stop_rule("give_up", give_up, lambda name, v: float(as_array(name, v, ())))
     restarts = positive_int("restarts", restarts, minimum=0)
     if restarts and rng is None:
         raise ValueError("rng (a numpy.random.Generator) is required when restarts > 0")
@@ -136,32 +205,8 @@ def optimize_policy(policy: Policy, model: Any,
                          f"upper_bound = {bound}: use a saturating cost such as costs.tracking_cost")
     t0 = time.perf_counter()
     theta0 = policy.params
-    scales = np.ones((1, theta0.size))  # theta_i = theta * scales[i]; row 0 is the nominal
-    if perturbations is not None:
-        eps = np.asarray(perturbations, dtype=float)
-        if eps.ndim != 2 or eps.shape[1] != theta0.size or not np.all(np.isfinite(eps)):
-            raise ValueError(f"perturbations must be finite [P, {theta0.size}], got shape {list(eps.shape)}")
-        scales = np.vstack([scales, 1.0 + eps])
-    if delta_scales is not None:
-        d = np.asarray(delta_scales, dtype=float)
-        if d.ndim != 2 or not d.shape[0] or not np.all(np.isfinite(d)) or np.any(d < 0):
-            raise ValueError(f"delta_scales must be finite, non-negative [S, n], got {delta_scales!r}")
-        delta_scales = d
-
-    def objective(theta: np.ndarray, grad: bool) -> float | tuple[float, np.ndarray]:
-        """Mean of the expected costs (and gradients) over the nominal and perturbed parameters and over the
-        models of the ensemble."""
-        values, grads = [], []
-        for scale in scales:
-            for out in ensemble_costs(policy.with_params(theta * scale), model, reference, cost, mean0, cov0, H,
-                                      delta_scales, grad=grad, obs_noise_var=obs_noise_var,
-                                      input_weight=input_weight):
-                values.append(out[0] if grad else out)
-                if grad:
-                    grads.append(scale * out[1])  # d/dtheta V(theta * scale) = scale * V'(theta * scale)
-        value = float(np.mean(values))
-        return (value, np.mean(grads, axis=0)) if grad else value
-
+    objective = search_objective(policy, model, reference, cost, mean0, cov0, H, perturbations=perturbations,
+                                 obs_noise_var=obs_noise_var, input_weight=input_weight, delta_scales=delta_scales)
     initial = objective(theta0, False)
     best_theta, best_value = theta0.copy(), initial
     bar = tqdm(desc=progress if isinstance(progress, str) else "policy search", unit="eval", disable=not progress,
@@ -170,32 +215,49 @@ def optimize_policy(policy: Policy, model: Any,
     # above any finite value: V <= H (upper_bound + rho |u_max|^2), every policy here being bounded by u_max
     fail_value = float(H) * (bound + nonnegative_float("input_weight", input_weight) * float(u_max @ u_max)) + 1.0
 
+    run_best: list[float] = []  # the current run's best value after each of its evaluations
+    stopped: list[str] = []
+
     def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal best_theta, best_value
         bar.update()
         try:
             value, grad = objective(theta, True)
         except FloatingPointError:
-            return fail_value, np.zeros_like(theta)
+            value, grad = fail_value, np.zeros_like(theta)
         if value < best_value:
             best_theta, best_value = theta.copy(), value
+        run_best.append(min(value, run_best[-1]) if run_best else value)
         bar.set_postfix(best=f"{best_value:.4f}")
         return value, grad
+
+    def check_stop(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+        n, best = len(run_best), run_best[-1]
+        if give_up_k and n >= give_up_k and best > give_up_bar:
+            stopped.append(f"gave up: best {best:.6g} above {give_up_bar:.6g} after {n} evaluations")
+        elif stall_w and n > stall_w and run_best[-1 - stall_w] - best < stall_tol * abs(best):
+            stopped.append(f"stalled: less than {stall_tol:g} relative over the last {stall_w} evaluations")
+        if stopped:
+            raise StopIteration
 
     runs = []
     for run in range(restarts + 1):
         start = theta0 if run == 0 else best_theta + restart_scale * (np.abs(best_theta) + 0.1) * \
             rng.standard_normal(theta0.shape)
+        run_best.clear()
+        stopped.clear()
         try:
-            res = scipy.optimize.minimize(fun, start, jac=True, method="L-BFGS-B",
-                                          options={"maxiter": maxiter})
-            runs.append({"start": run, "value": float(res.fun), "nit": int(res.nit),
-                         "message": str(res.message), "success": bool(res.success)})
+            res = scipy.optimize.minimize(fun, start, jac=True, method="L-BFGS-B", options={"maxiter": maxiter},
+                                          callback=check_stop if stall_w or give_up_k else None)
+            runs.append({"start": run, "value": float(res.fun), "nit": int(res.nit), "nfev": int(res.nfev),
+                         "message": stopped[0] if stopped else str(res.message),
+                         "success": bool(res.success or stopped)})
             if not np.isfinite(res.fun) or res.fun >= fail_value:
                 warnings.warn(f"policy search run {run} ended in a non-finite region: {res.message}",
                               PolicyOptimizationWarning, stacklevel=2)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            runs.append({"start": run, "value": float("nan"), "nit": 0, "message": repr(exc), "success": False})
+            runs.append({"start": run, "value": float("nan"), "nit": 0, "nfev": len(run_best), "message": repr(exc),
+                         "success": False})
             warnings.warn(f"policy search run {run} failed: {exc!r}; keeping the best policy so far",
                           PolicyOptimizationWarning, stacklevel=2)
     bar.close()
@@ -213,8 +275,8 @@ def available_cpus() -> int:
 def optimize_from_starts(starts: list[Policy], model: Any,
                          reference: LinearReference | Sequence[LinearReference], cost: StageCost,
                          mean0: object, cov0: object, H: int, *, workers: int | None = None,
-                         rng: np.random.Generator | None = None, progress: bool = False,
-                         **options: Any) -> list[OptimizationResult | FloatingPointError]:
+                         rng: np.random.Generator | None = None, give_up_after: int | None = None,
+                         progress: bool = False, **options: Any) -> list[OptimizationResult | FloatingPointError]:
     """:func:`optimize_policy` from each of several starts, the searches run concurrently in threads.
 
     One evaluation of the expected cost keeps about one core busy, and the compiled JAX programs release the
@@ -234,6 +296,10 @@ def optimize_from_starts(starts: list[Policy], model: Any,
     rng : numpy.random.Generator, optional
         Parent of the searches' generators (needed with ``restarts > 0``); its stream is not advanced (spawning
         only counts its children).
+    give_up_after : int, optional
+        Every search but the first ends after this many evaluations if its best value is still above the
+        objective at the first start (``optimize_policy(give_up=(give_up_after, V(starts[0])))``): it can then
+        hardly end below the first search, which starts there. ``None`` (default): every search runs its course.
     progress : bool
         A progress bar per search, labelled with its start's number.
     **options
@@ -250,12 +316,26 @@ def optimize_from_starts(starts: list[Policy], model: Any,
         return []
     workers = min(len(starts), available_cpus()) if workers is None else positive_int("workers", workers)
     rngs = [None] * len(starts) if rng is None else check_rng("rng", rng).spawn(len(starts))
+    if "give_up" in options:
+        raise TypeError("optimize_from_starts sets give_up per search: pass give_up_after instead")
+    give_up = [None] * len(starts)
+    if give_up_after is not None and len(starts) > 1:
+        give_up_after = positive_int("give_up_after", give_up_after)
+        objective_options = {k: options[k] for k in ("perturbations", "obs_noise_var", "input_weight",
+                                                     "delta_scales") if k in options}
+        try:
+            bar = search_objective(starts[0], model, reference, cost, mean0, cov0, H,
+                                   **objective_options)(starts[0].params, False)
+        except FloatingPointError:
+            bar = np.inf  # the first start cannot be scored: nothing to compare with
+        if np.isfinite(bar):
+            give_up[1:] = [(give_up_after, bar)] * (len(starts) - 1)
 
     def search(i: int) -> OptimizationResult | FloatingPointError:
         label = f"policy search {i + 1}/{len(starts)}" if progress and len(starts) > 1 else progress
         try:
             return optimize_policy(starts[i], model, reference, cost, mean0, cov0, H, rng=rngs[i], progress=label,
-                                   **options)
+                                   give_up=give_up[i], **options)
         except FloatingPointError as exc:
             return exc
 

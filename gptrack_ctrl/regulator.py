@@ -33,7 +33,7 @@ from .dynamics import DynamicsModel
 from .governor import ReferenceGovernor
 from .gp import GPOptimizationWarning
 from .lq import LQTracker, augmented_model, design_lq_tracker
-from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_from_starts
+from .optimize import OptimizationResult, PolicyOptimizationWarning, ensemble_costs, optimize_from_starts, stop_rule
 from .plants import CartPole, DoubleCartPole, Plant
 from .policies import (
     POLICY_TYPES,
@@ -68,8 +68,10 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: belief where even the LQ tracker drops the links, and the expected cost of every policy saturates), and
 #: settings that hold for one policy only ("per_policy": the nested cart-pole learners, linear and quadratic,
 #: train over a 4.5 s horizon on two reference speeds at once, the class's and 1.5 times faster, with which
-#: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did; the
-#: clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
+#: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did, and their
+#: searches end once they stall or, from the model-LQ start, once they are still above the current policy's cost
+#: after 40 evaluations, which nearly halves the search's work and leaves the learned trackers' costs unchanged to
+#: 3 digits; the clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
 #: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
 #: held them, and with these settings three seeds gave 1.09-1.15 times the plant's best LQ tracker's cost,
 #: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls; their tracker sits behind a
@@ -79,7 +81,8 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 PAPER_SETTINGS: dict[type, dict[str, Any]] = {
     CartPole: {"horizon": 3.0, "policy": "nested-saturated", "state_inputs": (1, 2, 3), "x0_std": 0.1,
                "model_lq_R": (1e-3, 3e-3, 1e-2),
-               "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": (1.0, 1.5)})},
+               "per_policy": dict.fromkeys(_NESTED, {"horizon": 4.5, "train_noise": (1.0, 1.5), "opt_stall": (30, 1e-4),
+                                                     "opt_give_up": 40})},
     DoubleCartPole: {"horizon": 5.0, "policy": "saturated-quadratic", "state_inputs": (1, 2, 3, 4, 5), "x0_std": 0.03,
                      "per_policy": dict.fromkeys((SaturatedLinearPolicy.kind, SaturatedQuadraticPolicy.kind), {
                          "iterations": 18, "policy_search": False, "choose_by": "noisy-state",
@@ -90,7 +93,7 @@ PAPER_SETTINGS: dict[type, dict[str, Any]] = {
 _GENERIC_SETTINGS: dict[str, Any] = {
     "horizon": 3.0, "policy": "linear", "x0_std": 0.1, "train_noise": 1.0, "state_inputs": None, "model_lq_R": (),
     "choose_by": "objective", "policy_search": True, "gp_restarts": 1, "gp_warm_start": False, "sparse_above": 600,
-    "iterations": 8, "governor_angle": None}
+    "iterations": 8, "governor_angle": None, "opt_stall": None, "opt_give_up": None}
 
 
 def _settings(plant: Plant, policy: str | None) -> tuple[str, dict[str, Any]]:
@@ -380,6 +383,20 @@ class SelfTuningRegulator:
         learner, whose training is warm-started; 1 otherwise).
     opt_maxiter, opt_restarts : int
         L-BFGS-B iterations and restarts of the policy search.
+    opt_stall : "auto", (int, float) or None
+        ``(w, tol)``: a search ends once its last ``w`` evaluations improved its best value by less than ``tol``
+        relative (:func:`~gptrack_ctrl.optimize.optimize_policy`, ``stall``). ``None``: each search runs to
+        ``opt_maxiter`` or to L-BFGS-B's own convergence. ``"auto"`` (default): the plant's for the policy,
+        ``(30, 1e-4)`` for the nested policies on the cart-pole, whose searches from the current policy
+        otherwise run on for tens of evaluations after they come within 1e-4 of their final value, ``None``
+        otherwise.
+    opt_give_up : "auto", int or None
+        The search from the model-LQ start ends after this many evaluations if it has not yet come below the
+        expected cost of the current policy, where the other search starts
+        (:func:`~gptrack_ctrl.optimize.optimize_from_starts`, ``give_up_after``). ``None``: it runs its course.
+        ``"auto"`` (default): the plant's for the policy, 40 for the nested policies on the cart-pole, where
+        that search starts at about twice the current policy's cost from the second iteration on and ends
+        above the other search, ``None`` otherwise.
     gp_warm_start : bool, optional
         Start each iteration's GP training from the previous model's hyperparameters (the ``gp_restarts``
         extra starts then perturb those) instead of pilco's start from the data. With a few rollouts more data
@@ -452,7 +469,8 @@ class SelfTuningRegulator:
                  robust_mode: str = "independent", robust_std: float = 0.15, choose_by: str | None = None,
                  policy_search: bool | None = None, final_search: bool = False,
                  gp_restarts: int | None = None, gp_warm_start: bool | None = None, opt_maxiter: int = 100,
-                 opt_restarts: int = 0, search_workers: int | None = None,
+                 opt_restarts: int = 0, opt_stall: tuple[int, float] | str | None = "auto",
+                 opt_give_up: int | str | None = "auto", search_workers: int | None = None,
                  sparse_above: int | str | None = "auto", n_inducing: int = 100, optimize_inducing: bool = False,
                  governor_angle: float | str | None = "auto", progress: bool = True) -> None:
         if not isinstance(plant, Plant):
@@ -573,6 +591,13 @@ class SelfTuningRegulator:
         self.gp_warm_start = bool(setting("gp_warm_start", gp_warm_start))
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
+        opt_stall, opt_give_up = (paper[name] if given == "auto" else given
+                                  for name, given in (("opt_stall", opt_stall), ("opt_give_up", opt_give_up)))
+        if isinstance(opt_stall, str) or isinstance(opt_give_up, str):
+            raise ValueError(f"opt_stall and opt_give_up take 'auto', None or their values, got {opt_stall!r} and "
+                             f"{opt_give_up!r}")
+        self.opt_stall = None if opt_stall is None else stop_rule("opt_stall", opt_stall, nonnegative_float)
+        self.opt_give_up = None if opt_give_up is None else positive_int("opt_give_up", opt_give_up)
         self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
         if isinstance(sparse_above, str):
             if sparse_above != "auto":
@@ -860,7 +885,8 @@ class SelfTuningRegulator:
             starts.append(candidates[int(np.argmin(values))])
         results = optimize_from_starts(starts, self.model, self._propagation_reference, self.cost, mean0, cov0, self.H,
                                        workers=self.search_workers, rng=rng, maxiter=self.opt_maxiter,
-                                       restarts=self.opt_restarts, perturbations=perturbations,
+                                       restarts=self.opt_restarts, stall=self.opt_stall,
+                                       give_up_after=self.opt_give_up, perturbations=perturbations,
                                        obs_noise_var=obs_noise_var, input_weight=self.input_weight,
                                        delta_scales=self.delta_scales, progress=self.progress)
         good = []

@@ -149,6 +149,81 @@ def test_searches_side_by_side_equal_searches_one_after_the_other(setup, monkeyp
         optimize_from_starts(starts, model, ref, cost, mean0, cov0, H, workers=0)
 
 
+def _recording(monkeypatch):
+    """Record every value the searches' objectives return, per policy start (by its parameters' bytes)."""
+    import gptrack_ctrl.optimize as optimize
+
+    values: dict[bytes, list[float]] = {}
+    original = optimize.search_objective
+
+    def search_objective(policy, *args, **kwargs):
+        objective = original(policy, *args, **kwargs)
+        seen = values.setdefault(policy.params.tobytes(), [])
+
+        def recorded(theta, grad):
+            out = objective(theta, grad)
+            if grad:
+                seen.append(out[0])
+            return out
+        return recorded
+
+    monkeypatch.setattr(optimize, "search_objective", search_objective)
+    return values
+
+
+def test_stall_ends_a_run_once_its_best_value_stops_improving(setup, monkeypatch):
+    """A stalled run is the first part of the full run, evaluation for evaluation; it ends at the first
+    iteration after which its last ``w`` evaluations improved the best value by less than ``tol`` relative,
+    and its result is the best value of that part."""
+    plant, ref, model, mean0, cov0 = setup
+    policy, cost = lq_start(plant, ref)
+    values = _recording(monkeypatch)
+    full = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=60, restarts=0)
+    full_values = values.pop(policy.params.tobytes())
+    w, tol = 5, 1e-3
+    stalled = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=60, restarts=0, stall=(w, tol))
+    seen = values.pop(policy.params.tobytes())
+    (run,) = stalled.runs
+    assert run["message"].startswith("stalled") and run["success"]
+    assert w < run["nfev"] == len(seen) < full.runs[0]["nfev"] == len(full_values)
+    assert seen == full_values[:len(seen)]
+    best = np.minimum.accumulate(seen)
+    assert best[-1 - w] - best[-1] < tol * abs(best[-1])
+    assert stalled.value == min(stalled.initial_value, best[-1]) >= full.value
+    never = optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=60, restarts=0, stall=(w, 0.0))
+    np.testing.assert_array_equal(never.policy.params, full.policy.params)  # tol 0: no improvement is < 0
+    assert never.runs == full.runs
+
+
+def test_give_up_ends_a_run_still_above_the_bar(setup, monkeypatch):
+    """``give_up=(k, bar)``: a run whose best is above ``bar`` after ``k`` evaluations ends at that iteration;
+    one that got below it runs its course. In ``optimize_from_starts`` the bar of every search but the first is
+    the first start's objective, and the first search is the one it runs alone."""
+    plant, ref, model, mean0, cov0 = setup
+    lq, cost = lq_start(plant, ref)
+    poor = LinearPolicy.random(5, 1, plant.u_max, np.random.default_rng(2), 0.1)
+    values = _recording(monkeypatch)
+    low = optimize_policy(poor, model, ref, cost, mean0, cov0, H, maxiter=40, restarts=0, give_up=(3, -1.0))
+    (run,) = low.runs
+    assert run["message"].startswith("gave up") and 3 <= run["nfev"] < 3 + 25
+    high = optimize_policy(poor, model, ref, cost, mean0, cov0, H, maxiter=40, restarts=0, give_up=(3, 1e9))
+    full = optimize_policy(poor, model, ref, cost, mean0, cov0, H, maxiter=40, restarts=0)
+    assert high.runs == full.runs and high.value == full.value
+    values.clear()
+    bar = long_term_cost(lq, model, ref, cost, mean0, cov0, H)
+    assert full.value > bar  # this start does not reach the first start's cost in 40 iterations
+    first, second = optimize_from_starts([lq, poor], model, ref, cost, mean0, cov0, H, workers=1, maxiter=40,
+                                         restarts=0, give_up_after=3)
+    assert second.runs[0]["message"].startswith("gave up") and second.runs[0]["nfev"] < full.runs[0]["nfev"]
+    assert np.minimum.accumulate(values[poor.params.tobytes()])[2] > bar * (1 - 1e-12)
+    alone = optimize_policy(lq, model, ref, cost, mean0, cov0, H, maxiter=40, restarts=0)
+    assert first.runs == alone.runs and first.value == alone.value
+    with pytest.raises(TypeError, match="give_up_after"):
+        optimize_from_starts([lq, poor], model, ref, cost, mean0, cov0, H, give_up=(3, 0.0))
+    with pytest.raises(ValueError, match="give_up_after"):
+        optimize_from_starts([lq, poor], model, ref, cost, mean0, cov0, H, give_up_after=0)
+
+
 def test_bad_arguments(setup):
     plant, ref, model, mean0, cov0 = setup
     policy = LinearPolicy.random(5, 1, plant.u_max, np.random.default_rng(0), 0.1)
@@ -159,3 +234,8 @@ def test_bad_arguments(setup):
         optimize_policy(policy, model, ref, cost, mean0, cov0, H, maxiter=0)
     with pytest.raises(ValueError, match="perturbations"):
         optimize_policy(policy, model, ref, cost, mean0, cov0, H, restarts=0, perturbations=np.zeros((2, 3)))
+    for bad in ((10,), (0, 1e-4), (10, -1.0), "10"):
+        with pytest.raises((ValueError, TypeError), match="stall"):
+            optimize_policy(policy, model, ref, cost, mean0, cov0, H, stall=bad)
+    with pytest.raises(ValueError, match="give_up"):
+        optimize_policy(policy, model, ref, cost, mean0, cov0, H, give_up=(5, np.nan))

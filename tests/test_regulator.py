@@ -273,6 +273,38 @@ def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
     assert seen == [stc.model_reference] and stc.model_reference is not ref
 
 
+def test_search_stopping_rules_by_default_and_given(problem, monkeypatch):
+    """The nested cart-pole learners stop a stalled search and give up a model-LQ search still above the current
+    policy's cost; the other policies run every search to its end unless told; both reach the searches."""
+    import gptrack_ctrl.regulator as regulator
+
+    plant, ref = problem
+    nested = SelfTuningRegulator(plant, ref, 2, progress=False)
+    assert (nested.opt_stall, nested.opt_give_up) == ((30, 1e-4), 40)
+    for kind in ("saturated", "linear"):
+        stc = SelfTuningRegulator(plant, ref, 2, policy=kind, progress=False)
+        assert (stc.opt_stall, stc.opt_give_up) == (None, None)
+    off = SelfTuningRegulator(plant, ref, 2, opt_stall=None, opt_give_up=None, progress=False)
+    assert (off.opt_stall, off.opt_give_up) == (None, None)
+    given = SelfTuningRegulator(plant, ref, 2, policy="saturated", opt_stall=(10, 1e-3), opt_give_up=5,
+                                model_lq_R=(), progress=False)
+    assert (given.opt_stall, given.opt_give_up) == ((10, 1e-3), 5)
+    seen = []
+
+    def record(*args, **kwargs):
+        seen.append(kwargs)
+        return []
+
+    monkeypatch.setattr(regulator, "optimize_from_starts", record)
+    given._policy = given._initial_policy(np.random.default_rng(0))
+    assert given._improve(*given.initial_belief(), np.random.default_rng(0)) == (None, "")
+    assert seen[0]["stall"] == (10, 1e-3) and seen[0]["give_up_after"] == 5
+    for bad in (dict(opt_stall="never"), dict(opt_stall=(0, 1e-4)), dict(opt_stall=(10, -1.0)),
+                dict(opt_give_up=0), dict(opt_give_up="later")):
+        with pytest.raises((ValueError, TypeError), match="opt_"):
+            SelfTuningRegulator(plant, ref, 2, **bad)
+
+
 def test_model_lq_starts_come_from_the_gp_linearisation(problem, fitted):
     plant, ref = problem
     stc = SelfTuningRegulator(plant, ref, 1, policy="linear", model_lq_R=[1e-2], progress=False)
