@@ -70,8 +70,8 @@ _NESTED = {cls.kind: cls for cls in (NestedSaturatedPolicy, NestedQuadraticPolic
 #: train over a 4.5 s horizon on two reference speeds at once, the class's and 1.5 times faster, with which
 #: neither dropped the pole after a fast reference move where one speed, 1.25 times the class's, did, and their
 #: searches end once they stall or, from the model-LQ start, once they are still above the current policy's cost
-#: after 40 evaluations, which nearly halves the search's work and leaves the learned trackers' costs unchanged to
-#: 3 digits; the clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
+#: after 40 evaluations, which cuts the fit time to about 0.6 and moved no Figure 7 mean cost by more than 0.0004;
+#: the clipped double cart-pole learners design the LQ law on the GP model instead of searching, over 60 s of
 #: interaction on the exact GP: the search's policies dropped the links where LQ designs on the same models
 #: held them, and with these settings three seeds gave 1.09-1.15 times the plant's best LQ tracker's cost,
 #: with its one fall, where the search gave 1.9-3.8 times with 5-13 falls; their tracker sits behind a
@@ -395,8 +395,8 @@ class SelfTuningRegulator:
         expected cost of the current policy, where the other search starts
         (:func:`~gptrack_ctrl.optimize.optimize_from_starts`, ``give_up_after``). ``None``: it runs its course.
         ``"auto"`` (default): the plant's for the policy, 40 for the nested policies on the cart-pole, where
-        that search starts at about twice the current policy's cost from the second iteration on and ends
-        above the other search, ``None`` otherwise.
+        from the second iteration on that search starts well above the current policy's cost and ends above
+        the other search, ``None`` otherwise.
     gp_warm_start : bool, optional
         Start each iteration's GP training from the previous model's hyperparameters (the ``gp_restarts``
         extra starts then perturb those) instead of pilco's start from the data. With a few rollouts more data
@@ -591,7 +591,7 @@ class SelfTuningRegulator:
         self.gp_warm_start = bool(setting("gp_warm_start", gp_warm_start))
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
-        opt_stall, opt_give_up = (paper[name] if given == "auto" else given
+        opt_stall, opt_give_up = (paper[name] if isinstance(given, str) and given == "auto" else given
                                   for name, given in (("opt_stall", opt_stall), ("opt_give_up", opt_give_up)))
         if isinstance(opt_stall, str) or isinstance(opt_give_up, str):
             raise ValueError(f"opt_stall and opt_give_up take 'auto', None or their values, got {opt_stall!r} and "
