@@ -484,6 +484,14 @@ class SelfTuningRegulator:
         def setting(name: str, given: Any) -> Any:
             return paper[name] if given is None else given
 
+        def auto(name: str, given: Any, what: str) -> Any:
+            """A setting whose ``None`` is a value: ``"auto"`` takes the plant's, another string is an error."""
+            if not isinstance(given, str):
+                return given
+            if given != "auto":
+                raise ValueError(f"{name} must be 'auto', None or {what}, got {given!r}")
+            return paper[name]
+
         if policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
         if policy in _CLIPPED and plant.m != 1:
@@ -591,26 +599,17 @@ class SelfTuningRegulator:
         self.gp_warm_start = bool(setting("gp_warm_start", gp_warm_start))
         self.opt_maxiter = positive_int("opt_maxiter", opt_maxiter)
         self.opt_restarts = positive_int("opt_restarts", opt_restarts, minimum=0)
-        opt_stall, opt_give_up = (paper[name] if isinstance(given, str) and given == "auto" else given
-                                  for name, given in (("opt_stall", opt_stall), ("opt_give_up", opt_give_up)))
-        if isinstance(opt_stall, str) or isinstance(opt_give_up, str):
-            raise ValueError(f"opt_stall and opt_give_up take 'auto', None or their values, got {opt_stall!r} and "
-                             f"{opt_give_up!r}")
+        opt_stall = auto("opt_stall", opt_stall, "a pair (evaluations, relative tolerance)")
+        opt_give_up = auto("opt_give_up", opt_give_up, "a number of evaluations")
         self.opt_stall = None if opt_stall is None else stop_rule("opt_stall", opt_stall, nonnegative_float)
         self.opt_give_up = None if opt_give_up is None else positive_int("opt_give_up", opt_give_up)
         self.search_workers = None if search_workers is None else positive_int("search_workers", search_workers)
-        if isinstance(sparse_above, str):
-            if sparse_above != "auto":
-                raise ValueError(f"sparse_above must be 'auto', None or a number of pairs, got {sparse_above!r}")
-            sparse_above = paper["sparse_above"]
+        sparse_above = auto("sparse_above", sparse_above, "a number of pairs")
         self.sparse_above = None if sparse_above is None else positive_int("sparse_above", sparse_above)
         self.default_iterations = int(paper["iterations"])
         self.n_inducing = positive_int("n_inducing", n_inducing)
         self.optimize_inducing = bool(optimize_inducing)
-        if isinstance(governor_angle, str):
-            if governor_angle != "auto":
-                raise ValueError(f"governor_angle must be 'auto', None or an angle in rad, got {governor_angle!r}")
-            governor_angle = paper["governor_angle"]
+        governor_angle = auto("governor_angle", governor_angle, "an angle in rad")
         self.governor_angle = None if governor_angle is None else float(positive_std("governor_angle",
                                                                                       governor_angle, 1)[0])
         self.progress = bool(progress)

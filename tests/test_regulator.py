@@ -276,8 +276,6 @@ def test_policy_search_predicts_with_the_training_filter(problem, monkeypatch):
 def test_search_stopping_rules_by_default_and_given(problem, monkeypatch):
     """The nested cart-pole learners stop a stalled search and give up a model-LQ search still above the current
     policy's cost; the other policies run every search to its end unless told; both reach the searches."""
-    import gptrack_ctrl.regulator as regulator
-
     plant, ref = problem
     nested = SelfTuningRegulator(plant, ref, 2, progress=False)
     assert (nested.opt_stall, nested.opt_give_up) == ((30, 1e-4), 40)
