@@ -118,7 +118,7 @@ def sweep_arguments(Hr: list[int], seeds: list[int], policy: str = "linear") -> 
     the same ones as the Figure 7 records.
     """
     return argparse.Namespace(Hr=[*Hr, 7] if max(Hr) < 7 else list(Hr), seeds=list(seeds), policies=[policy],
-                              iterations=8, n_eval=20, seconds=30.0, eval_seed=12345, nmpc=False)
+                              iterations=8, n_eval=20, seconds=30.0, eval_seed=12345, nmpc=[])
 
 
 def variant_tasks(name: str, Hr: list[int], seeds: list[int]) -> list[dict]:

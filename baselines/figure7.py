@@ -18,6 +18,7 @@ summary is ``OUT/figure7.json`` (records + arguments), ``OUT/figure7.md`` (print
     python baselines/figure7.py --Hr 1 3 7 --seeds 0 1 2 --policies linear
     python baselines/figure7.py --policies                 # LQ trackers only
     python baselines/figure7.py --policies --nmpc          # LQ trackers and NMPC (best LQ H=20 R) as a third line
+    python baselines/figure7.py --policies --nmpc quadratic tip   # and the NMPC on the evaluation's own tip cost
     python baselines/figure7.py --learner-options '{"train_start": "rest"}' --out results/fig7_rest   # ablation
     python baselines/figure7.py --scheduler tcp://10.0.0.5:8786   # a Dask cluster (pip install "gptrack-ctrl[sweep]")
     python baselines/figure7.py --replot                   # redraw from OUT/figure7.json
@@ -46,7 +47,7 @@ from tqdm.auto import tqdm
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
 from gptrack_ctrl.lq import tune_lq_tracker
-from gptrack_ctrl.nmpc import NMPCSolverWarning, design_nmpc_tracker
+from gptrack_ctrl.nmpc import COSTS, NMPCSolverWarning, design_nmpc_tracker
 from gptrack_ctrl.plots import _pyplot, plot_preview_sweep, save_figure
 from gptrack_ctrl.policies import Policy, policy_from_dict
 from gptrack_ctrl.regulator import POLICIES, LearnedTracker, SelfTuningRegulator
@@ -55,7 +56,7 @@ from gptrack_ctrl.sweep import make_executor, run_tasks
 
 HORIZON_SECONDS = 3.0  # the paper's receding horizon: 20 steps of 0.15 s
 LQ_NAMES = ("LQ H=20", "LQ inf")
-NMPC_NAME = "NMPC H=20"
+NMPC_NAMES = {"quadratic": "NMPC H=20", "tip": "NMPC tip H=20"}
 #: the figure's learned policies: the cart-pole learner's linear and quadratic nested saturations
 FIGURE_POLICIES = ("nested-saturated", "nested-quadratic")
 NMPC_SUBSTEPS = 3  # RK4 substeps of the NMPC prediction model (within 1e-4 of the plant's 75)
@@ -104,10 +105,11 @@ def lq_task(Hr: int, horizon: int | None, n_eval: int, seconds: float, eval_seed
     return record
 
 
-def nmpc_task(Hr: int, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:
-    """NMPC (quadratic cost, the paper's horizon) with the input weight of the best LQ H=20 tracker, evaluated.
+def nmpc_task(Hr: int, cost: str, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:
+    """NMPC (objective ``cost``, the paper's horizon) with the input weight of the best LQ H=20 tracker, evaluated.
 
     The weight comes from the same sweep as :func:`lq_task`'s (``eval_seed``, padded to ``Hr_max``).
+    ``cost="quadratic"`` is the LQ objective, ``cost="tip"`` the evaluation's own saturating tip cost.
     """
     with threadpool_limits(1):
         t0 = time.perf_counter()
@@ -118,11 +120,12 @@ def nmpc_task(Hr: int, n_eval: int, seconds: float, eval_seed: int, Hr_max: int)
                                    rng=np.random.default_rng(eval_seed), pad_Hr=Hr_max)
         c = plant.tracking_output
         ctrl = design_nmpc_tracker(plant, Hr, Q=np.outer(c, c), R=sweep.best_R, reference=reference, horizon=horizon,
-                                   substeps=NMPC_SUBSTEPS)
-        record = {"kind": "lq", "Hr": Hr, "controller": NMPC_NAME, "horizon": horizon, "R": float(sweep.best_R)}
+                                   cost=cost, substeps=NMPC_SUBSTEPS)
+        name = NMPC_NAMES[cost]
+        record = {"kind": "lq", "Hr": Hr, "controller": name, "horizon": horizon, "R": float(sweep.best_R)}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NMPCSolverWarning)  # counted on the tracker, kept in the record
-            record.update(_evaluate_both(NMPC_NAME, ctrl, plant, reference, n_eval, T, eval_seed))
+            record.update(_evaluate_both(name, ctrl, plant, reference, n_eval, T, eval_seed))
         record.update(nmpc_failures=ctrl.failures, task_s=time.perf_counter() - t0)
     return record
 
@@ -178,8 +181,8 @@ def build_tasks(args: argparse.Namespace, options: dict) -> list[dict]:
     horizon = round(HORIZON_SECONDS / paper_problem("cartpole")[0].dt)
     lq = [{"fn": "lq_task", "kwargs": {"Hr": Hr, "horizon": h, **common, "Hr_max": Hr_max}}
           for Hr in sorted(args.Hr, reverse=True) for h in (horizon, None)]
-    nmpc = [{"fn": "nmpc_task", "kwargs": {"Hr": Hr, **common, "Hr_max": Hr_max}}
-            for Hr in sorted(args.Hr, reverse=True)] if args.nmpc else []
+    nmpc = [{"fn": "nmpc_task", "kwargs": {"Hr": Hr, "cost": cost, **common, "Hr_max": Hr_max}}
+            for Hr in sorted(args.Hr, reverse=True) for cost in sorted(args.nmpc, reverse=True)]
     return learned + nmpc + lq
 
 
@@ -344,8 +347,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")
     ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
                     help="run on this Dask scheduler instead of local processes")
-    ap.add_argument("--nmpc", action="store_true",
-                    help="add NMPC with the best LQ H=20 weight as a third line (about 3 min per Hr)")
+    ap.add_argument("--nmpc", nargs="*", choices=COSTS, default=None,
+                    help="add NMPC with the best LQ H=20 weight: alone, the quadratic (LQ) objective as a third "
+                         "line (about 1 min per Hr); with costs, a line for each ('tip': the evaluation's cost, "
+                         "about 4 min per Hr)")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference in s (30)")
     ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation references")
@@ -357,6 +362,11 @@ def _parser() -> argparse.ArgumentParser:
                     "records.jsonl.prev)")
     ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure7.json")
     return ap
+
+
+def nmpc_costs(given: list[str] | None) -> list[str]:
+    """The NMPC objectives ``--nmpc`` asks for: none without it, the LQ objective for a bare ``--nmpc``."""
+    return [] if given is None else sorted(set(given or ["quadratic"]))
 
 
 def learner_options(ap: argparse.ArgumentParser, text: str, reserved: tuple[str, ...] = ("policy", "progress")
@@ -388,6 +398,7 @@ def check_learner(ap: argparse.ArgumentParser, problem: str, policies: list, opt
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
+    args.nmpc = nmpc_costs(args.nmpc)
     out = Path(args.out)
     if args.replot:
         saved = json.loads((out / "figure7.json").read_text())

@@ -84,6 +84,29 @@ def test_figure7_runs_end_to_end_at_a_tiny_size_with_both_of_the_learners_polici
     assert (tmp_path / "hazard" / "hazard.png").stat().st_size > 0
 
 
+def test_figure7_nmpc_lines_take_the_best_lq_weight_per_objective(scripts, tmp_path):
+    figure7, _ = scripts
+    parser = figure7._parser()
+    for given, costs in (([], []), (["--nmpc"], ["quadratic"]), (["--nmpc", "tip", "quadratic"], ["tip", "quadratic"])):
+        args = parser.parse_args(["--Hr", "2", "3", "--policies", *given])
+        args.nmpc = figure7.nmpc_costs(args.nmpc)
+        nmpc = [t["kwargs"] for t in figure7.build_tasks(args, {}) if t["fn"] == "nmpc_task"]
+        assert [(k["Hr"], k["cost"]) for k in nmpc] == [(Hr, c) for Hr in (3, 2) for c in costs]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--nmpc", "linear"])
+    argv = ["--Hr", "1", "--policies", "--nmpc", "quadratic", "tip", "--n-eval", "1", "--seconds", "1.5",
+            "--jobs", "1", "--out", str(tmp_path)]
+    assert figure7.main(argv) == 0
+    records = {r["controller"]: r for r in json.loads((tmp_path / "figure7.json").read_text())["records"]}
+    assert sorted(records) == ["LQ H=20", "LQ inf", "NMPC H=20", "NMPC tip H=20"]
+    for name in ("NMPC H=20", "NMPC tip H=20"):
+        r = records[name]
+        assert r["R"] == records["LQ H=20"]["R"] and r["horizon"] == 20 and r["nmpc_failures"] >= 0
+        assert len(r["costs"]) == len(r["stationary_costs"]) == 1 and 0 <= r["mean"] <= 1
+    assert records["NMPC tip H=20"]["costs"] != records["NMPC H=20"]["costs"]  # two objectives, two plans
+    assert "NMPC tip H=20" in (tmp_path / "figure7.md").read_text()
+
+
 @pytest.mark.filterwarnings("ignore:the receding-horizon law")  # the tiny model-LQ horizon
 def test_fit_time_reports_each_fit_and_the_same_policy_with_searches_side_by_side_or_not(tmp_path, monkeypatch):
     fit_time = import_baseline("fit_time")
