@@ -671,7 +671,11 @@ class SelfTuningRegulator:
 
     @property
     def controller(self) -> LearnedTracker | ReferenceGovernor:
-        """The current learned tracker (after :meth:`fit`), behind its reference governor with ``governor_angle``."""
+        """The current learned tracker (after :meth:`fit`), behind its reference governor with ``governor_angle``.
+
+        Each access builds a new tracker (with a governor, on a fresh linearisation of the GP model), so bind it
+        to a name once rather than reading the property at every step of a loop.
+        """
         if self._policy is None:
             raise RuntimeError("call fit() first")
         tracker = LearnedTracker(self._policy, n=self.plant.n, p=self.reference.p, Hr=self.Hr, dt=self.plant.dt)
