@@ -350,7 +350,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--nmpc", nargs="*", choices=COSTS, default=None,
                     help="add NMPC with the best LQ H=20 weight: alone, the quadratic (LQ) objective as a third "
                          "line (about 1 min per Hr); with costs, a line for each ('tip': the evaluation's cost, "
-                         "about 4 min per Hr)")
+                         "about 2-3 min per Hr)")
     ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference in s (30)")
     ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation references")
