@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 import time
 import warnings
@@ -109,6 +110,11 @@ def search_objective(policy: Policy, model: Any, reference: LinearReference | Se
         return (value, np.mean(grads, axis=0)) if grad else value
 
     return objective
+
+
+#: the keyword arguments of :func:`optimize_policy` that shape its objective: those of :func:`search_objective`
+_OBJECTIVE_KEYWORDS = frozenset(name for name, parameter in inspect.signature(search_objective).parameters.items()
+                                if parameter.kind is parameter.KEYWORD_ONLY)
 
 
 def stop_rule(name: str, rule: object, check: Callable[[str, object], float]) -> tuple[int, float]:
@@ -321,8 +327,7 @@ def optimize_from_starts(starts: list[Policy], model: Any,
     give_up = [None] * len(starts)
     if give_up_after is not None and len(starts) > 1:
         give_up_after = positive_int("give_up_after", give_up_after)
-        objective_options = {k: options[k] for k in ("perturbations", "obs_noise_var", "input_weight",
-                                                     "delta_scales") if k in options}
+        objective_options = {k: v for k, v in options.items() if k in _OBJECTIVE_KEYWORDS}
         try:
             bar = search_objective(starts[0], model, reference, cost, mean0, cov0, H,
                                    **objective_options)(starts[0].params, False)
