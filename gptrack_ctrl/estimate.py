@@ -34,6 +34,7 @@ from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints, UnscentedKalma
 from . import _io
 from ._checks import as_array, as_vector, is_sample_period, output_matrix, positive_std, state_indices
 from .dynamics import DynamicsModel
+from .simulate import reset_controller
 
 __all__ = ["KalmanObserver", "OutputFeedback", "UnscentedObserver"]
 
@@ -369,8 +370,7 @@ class OutputFeedback:
     def reset(self, x0_mean: object = None) -> None:
         """Restart the observer from its initial belief (mean ``x0_mean``, 0 when omitted), and the controller."""
         self.observer.reset(x0_mean)
-        if callable(getattr(self.controller, "reset", None)):
-            self.controller.reset()
+        reset_controller(self.controller)
 
     def __call__(self, y: object, preview: object) -> np.ndarray:
         """Input ``u`` [m] for the measurement ``y`` [n_y] and the preview [Hr, p]."""

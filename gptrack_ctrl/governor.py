@@ -26,6 +26,7 @@ import numpy as np
 from . import _io
 from ._checks import as_array, positive_int, positive_std
 from .reference import augmented_state
+from .simulate import reset_controller
 
 if TYPE_CHECKING:
     from .lq import LQTracker
@@ -155,8 +156,7 @@ class ReferenceGovernor:
         """Start afresh: the governed preview from rest, and the controller's :meth:`reset` if it has one."""
         self._v: np.ndarray | None = None
         self.kappas: list[float] = []
-        if callable(getattr(self.controller, "reset", None)):
-            self.controller.reset()
+        reset_controller(self.controller)
 
     def governed_preview(self, x: object, preview: object) -> np.ndarray:
         """The preview [Hr, p] the controller sees at state ``x`` [n] for the true ``preview`` [Hr, p].

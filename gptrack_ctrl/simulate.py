@@ -40,6 +40,13 @@ class Controller(Protocol):
     def __call__(self, x: np.ndarray, preview: np.ndarray) -> np.ndarray: ...
 
 
+def reset_controller(ctrl: object) -> None:
+    """Call ``ctrl.reset()`` if it has one: a controller with memory (an observer, a warm-started NMPC, a
+    governor) starts afresh; a plain function has nothing to forget."""
+    if callable(getattr(ctrl, "reset", None)):
+        ctrl.reset()
+
+
 class ZeroController:
     """Applies ``u = 0`` whatever it sees: the "doing nothing" baseline.
 
@@ -202,8 +209,7 @@ def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: obje
                             else as_array("S", S, (plant.n, ref.shape[1])))
     X, U, C = np.empty((T + 1, plant.n)), np.empty((T, plant.m)), np.empty(T)
     X[0] = x
-    if callable(getattr(ctrl, "reset", None)):
-        ctrl.reset()  # a controller with memory starts each rollout afresh
+    reset_controller(ctrl)  # a controller with memory starts each rollout afresh
     for k in range(T):
         y = X[k] if C_y is None else C_y @ X[k]
         if rng is not None:
