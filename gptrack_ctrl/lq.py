@@ -45,7 +45,7 @@ gain of :math:`(A, B, Q, R)` and does not depend on ``Hr``; the preview block is
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -298,21 +298,38 @@ class LQTracker:
                           states=self._signal_names(), inputs=[f"n[{i}]" for i in range(w)],
                           outputs=[f"e[{i}]" for i in range(n)])
 
-    def to_statespace(self) -> control.StateSpace:
+    def to_statespace(self, state_names: Sequence[str] | None = None) -> control.StateSpace:
         """The unsaturated law as a static python-control system: ``u = D x_tr`` with ``D = -K``.
+
+        Parameters
+        ----------
+        state_names : sequence of str, optional
+            Names of the plant-state inputs, e.g. ``plant.state_names``, the outputs of ``plant.to_nlsys()``, so
+            that ``control.interconnect`` closes the loop by name; ``x[i]`` by default.
 
         Returns
         -------
         control.StateSpace
-            No states, inputs ``x[i]`` then ``xr[j]`` (the augmented state), outputs ``u[i]``; ``dt`` of the
-            design model. Drops into ``control.interconnect`` by those names.
+            No states, inputs the plant state (``state_names``) then ``xr[j]`` (the preview), outputs ``u[i]``;
+            ``dt`` of the design model.
         """
         return control.ss(np.zeros((0, 0)), np.zeros((0, self.q)), np.zeros((self.m, 0)), -self.K, self.dt,
-                          name="lq_tracker", inputs=self._signal_names(), outputs=[f"u[{i}]" for i in range(self.m)])
+                          name="lq_tracker", inputs=self._signal_names(state_names),
+                          outputs=[f"u[{i}]" for i in range(self.m)])
 
-    def _signal_names(self) -> list[str]:
-        """Names of the augmented state: ``x[i]`` for the plant, ``xr[j]`` for the preview."""
-        return [f"x[{i}]" for i in range(self.n)] + [f"xr[{j}]" for j in range(self.q - self.n)]
+    def _signal_names(self, state_names: Sequence[str] | None = None) -> list[str]:
+        """Names of the augmented state: ``state_names`` (``x[i]`` by default) for the plant, ``xr[j]`` for the
+        preview."""
+        if state_names is None:
+            states = [f"x[{i}]" for i in range(self.n)]
+        else:
+            states = [str(name) for name in state_names]
+            if len(states) != self.n or len(set(states)) != self.n:
+                raise ValueError(f"state_names must be {self.n} distinct names, got {list(state_names)!r}")
+        preview = [f"xr[{j}]" for j in range(self.q - self.n)]
+        if set(states) & set(preview):
+            raise ValueError(f"state_names must not reuse the preview's names xr[j], got {states!r}")
+        return states + preview
 
     def __repr__(self) -> str:
         law = "infinite horizon" if self.horizon is None else f"receding horizon H={self.horizon}"

@@ -249,6 +249,28 @@ def test_to_statespace_is_the_static_gain_minus_K(cp_sys, cp_Q, first_order):
     np.testing.assert_allclose(np.reshape(resp.outputs, -1), [lq.action(x)[0] for x in X.T], rtol=1e-12)
 
 
+def test_to_statespace_with_the_plant_state_names_closes_the_loop_in_interconnect(cp_Q, first_order):
+    plant = CartPole()
+    lq = design_lq_tracker(plant.linearize(), 2, Q=cp_Q, R=R0, reference=first_order, horizon=20)
+    gain = lq.to_statespace(plant.state_names)
+    assert gain.input_labels == [*plant.state_names, "xr[0]", "xr[1]"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an input left unconnected is a python-control warning
+        loop = control.interconnect([plant.to_nlsys(), gain], inplist=["xr[0]", "xr[1]"], inputs=["r0", "r1"],
+                                    outlist=list(plant.state_names))
+    T, x0 = 30, np.array([0.1, 0.0, 0.1, 0.0])
+    preview = 0.2 * np.random.default_rng(3).standard_normal((2, T))
+    resp = control.input_output_response(loop, plant.dt * np.arange(T), preview, X0=x0)
+    x = x0
+    for k in range(T):  # the same unsaturated law iterated on the plant's own step
+        np.testing.assert_allclose(resp.outputs[:, k], x, rtol=1e-9, atol=1e-12)
+        x = plant.step(x, -lq.K @ np.concatenate([x, preview[:, k]]))
+    with pytest.raises(ValueError, match="distinct names"):
+        lq.to_statespace(["x", "x", "theta", "thetadot"])
+    with pytest.raises(ValueError, match="xr"):
+        lq.to_statespace(["x", "xdot", "theta", "xr[0]"])
+
+
 def test_plant_block_is_regulator_gain_independent_of_Hr(cp_sys, cp_Q, first_order):
     K_lqr, _, _ = control.dlqr(cp_sys.A, cp_sys.B, cp_Q, R0)
     for Hr in (1, 4, 7):
