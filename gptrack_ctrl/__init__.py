@@ -12,7 +12,7 @@ from .dynamics import DynamicsModel
 from .estimate import KalmanObserver, OutputFeedback, UnscentedObserver
 from .governor import ReferenceGovernor
 from .gp import GPModel
-from .lq import LQTracker, design_lq_tracker, tune_lq_tracker
+from .lq import LQTracker, UnstableDesignWarning, design_lq_tracker, tune_lq_tracker
 from .nmpc import NMPCSolverWarning, NMPCTracker, design_nmpc_tracker
 from .optimize import optimize_policy
 from .plants import CartPole, DoubleCartPole, Plant
@@ -35,8 +35,8 @@ __all__ = [
     "CartPole", "DoubleCartPole", "DynamicsModel", "GPModel", "KalmanObserver", "LQTracker", "LearnedTracker",
     "LinearPolicy", "LinearReference", "NMPCSolverWarning", "NMPCTracker", "NestedQuadraticPolicy",
     "NestedSaturatedPolicy", "OutputFeedback", "Plant", "QuadraticCost", "QuadraticPolicy", "ReferenceGovernor",
-    "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost",
-    "SelfTuningRegulator", "TipCost", "Trajectory", "UnscentedObserver", "ZeroController", "cart_position_map",
+    "SaturatedLinearPolicy", "SaturatedQuadraticPolicy", "SaturatingCost", "SelfTuningRegulator", "TipCost",
+    "Trajectory", "UnscentedObserver", "UnstableDesignWarning", "ZeroController", "cart_position_map",
     "design_lq_tracker", "design_nmpc_tracker", "evaluate", "load", "long_term_cost", "optimize_policy",
     "predict_trajectory", "simulate", "tracking_cost", "tune_lq_tracker",
 ]

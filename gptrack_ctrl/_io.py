@@ -8,6 +8,7 @@ suffix, on save and on load alike. A damaged or foreign file is a ``ValueError``
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 import zipfile
 from pathlib import Path
@@ -146,8 +147,16 @@ def unnest(path: Path, name: str, arrays: dict[str, np.ndarray], meta: dict[str,
     return getattr(importlib.import_module(module), cls)._from_saved(path, own, member, **kwargs)
 
 
-def load(path: str | Path) -> Any:
+def load(path: str | Path, **options: Any) -> Any:
     """Read anything the package saved, as the object of the class that saved it.
+
+    Parameters
+    ----------
+    path : str or Path
+        With or without ``.npz``.
+    **options
+        Passed on to that class's ``load``, e.g. ``step=plant.step`` for an unscented observer (or an
+        output-feedback controller holding one) whose transition is code and was not saved.
 
     Examples
     --------
@@ -166,4 +175,17 @@ def load(path: str | Path) -> Any:
         raise ValueError(f"{path} holds a {meta['class']!r}, which this version cannot read; "
                          f"known: {sorted(KINDS)}")
     module, name = KINDS[meta["class"]]
-    return getattr(importlib.import_module(module), name).load(resolve(path))
+    cls = getattr(importlib.import_module(module), name)
+    try:
+        inspect.signature(cls.load).bind(path, **options)
+    except TypeError:
+        raise TypeError(f"{path} holds a {meta['class']}, whose load takes no {sorted(options)}") from None
+    return cls.load(resolve(path), **options)
+
+
+def check_saveable(obj: Any) -> None:
+    """``TypeError`` unless ``obj`` has a saved form (``_saved``), naming the controllers that have one."""
+    if not hasattr(obj, "_saved"):
+        raise TypeError(f"cannot save a {type(obj).__name__}: the controllers that save are LQTracker, "
+                        "LearnedTracker and ReferenceGovernor (an NMPCTracker holds a compiled solver: build it "
+                        "again with design_nmpc_tracker)")

@@ -25,6 +25,7 @@ import numpy as np
 
 from . import _io
 from ._checks import as_array, positive_int, positive_std
+from .estimate import OutputFeedback
 from .reference import augmented_state
 from .simulate import reset_controller
 
@@ -92,8 +93,13 @@ class ReferenceGovernor:
         if not callable(controller):
             raise TypeError(f"controller must be callable as controller(x, preview) -> u, got "
                             f"{type(controller).__name__}")
+        if isinstance(controller, OutputFeedback):
+            raise TypeError("a governor predicts from the plant state, and an OutputFeedback is called with the "
+                            "measurement: put the governor inside it, OutputFeedback(governor, observer)")
         self.controller = controller
         self.n = positive_int("n", n)
+        if getattr(controller, "n", self.n) != self.n:
+            raise ValueError(f"the controller acts on n = {controller.n} plant states, the governor got n = {self.n}")
         self.A_tr = as_array("A_tr", A_tr, (None, None))
         q = self.A_tr.shape[0]
         if self.A_tr.shape != (q, q) or q <= self.n:
@@ -199,8 +205,7 @@ class ReferenceGovernor:
         return _io.save(path, *self._saved())
 
     def _saved(self) -> tuple[str, dict[str, np.ndarray], dict[str, Any]]:
-        if not hasattr(self.controller, "_saved"):
-            raise TypeError(f"cannot save a {type(self.controller).__name__}: only controllers of this package save")
+        _io.check_saveable(self.controller)
         c_arrays, c_meta = _io.nest("controller", self.controller)
         arrays = {"A_tr": self.A_tr, "B_tr": self.B_tr, "K": self.K, "bound_indices": self.bound_indices,
                   "bound_values": self.bound_values, **c_arrays}

@@ -64,7 +64,8 @@ if TYPE_CHECKING:
     from .plants import Plant
     from .simulate import EvaluationTable
 
-__all__ = ["LQSweep", "LQTracker", "UnstableDesignWarning", "design_lq_tracker", "load", "tune_lq_tracker"]
+__all__ = ["LQSweep", "LQTracker", "UnstableDesignWarning", "augmented_model", "design_lq_tracker", "load",
+           "tune_lq_tracker"]
 
 _ARRAYS = ("K", "A_tr", "B_tr", "Q_tr", "B_r", "C_r", "P", "Q", "R")
 

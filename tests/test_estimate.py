@@ -253,6 +253,9 @@ def test_output_feedback_saves_and_loads(cartpole_lq, learned_pair, tmp_path):
     with pytest.raises(ValueError, match=r"plant_ukf\.npz: the observer's transition .* pass it back"):
         gptrack_ctrl.load(path)
     _same_outputs(plant_ukf, OutputFeedback.load(path, step=plant.step), 2, lq.Hr)
+    _same_outputs(plant_ukf, gptrack_ctrl.load(path, step=plant.step), 2, lq.Hr)  # as the error message says
+    with pytest.raises(TypeError, match="KalmanObserver, whose load takes no"):
+        gptrack_ctrl.load(kf_pair.observer.save(tmp_path / "kf_observer"), step=plant.step)
     back = KalmanObserver.load(kf_pair.observer.save(tmp_path / "observer"))
     np.testing.assert_array_equal(back.process_std, [0.01, 0.02, 0.01, 0.05])
     assert back.x0_std == 0.2 and back.dt == plant.dt

@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from gptrack_ctrl import DoubleCartPole, LinearReference, ReferenceGovernor, design_lq_tracker, evaluate, load
+from gptrack_ctrl import (
+    DoubleCartPole,
+    KalmanObserver,
+    LinearReference,
+    OutputFeedback,
+    ReferenceGovernor,
+    design_lq_tracker,
+    evaluate,
+    load,
+)
 from gptrack_ctrl.reference import cart_position_map
 
 ANGLES = {2: 0.15, 4: 0.15}
@@ -118,7 +127,7 @@ def test_save_load_round_trip(double, tmp_path):
     r = ref.sample(20, np.random.default_rng(2), r0=[0.0, 1.0])
     np.testing.assert_array_equal([gov(np.zeros(6), r[k:k + 1]) for k in range(20)],
                                   [back(np.zeros(6), r[k:k + 1]) for k in range(20)])
-    with pytest.raises(TypeError, match="cannot save"):
+    with pytest.raises(TypeError, match="cannot save a function: the controllers that save are LQTracker"):
         ReferenceGovernor(lambda x, preview: np.zeros(1), lq.A_tr, lq.B_tr, lq.K, n=6).save(tmp_path / "f")
 
 
@@ -134,3 +143,8 @@ def test_bad_arguments_are_named(double):
         ReferenceGovernor(lq, lq.A_tr[:6, :6], lq.B_tr[:6], lq.K[:, :6], n=6)
     with pytest.raises(ValueError, match="horizon"):
         ReferenceGovernor.for_tracker(lq, ANGLES, horizon=0)
+    with pytest.raises(ValueError, match="n = 6 plant states, the governor got n = 5"):
+        ReferenceGovernor(lq, lq.A_tr, lq.B_tr, lq.K, n=5)
+    observer = KalmanObserver(DoubleCartPole().linearize(), np.eye(6)[[0, 2, 4]], measurement_std=0.01)
+    with pytest.raises(TypeError, match=r"put the governor inside it, OutputFeedback\(governor, observer\)"):
+        ReferenceGovernor.for_tracker(lq, ANGLES, controller=OutputFeedback(lq, observer))
