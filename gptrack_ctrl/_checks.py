@@ -132,6 +132,15 @@ def check_rng(name: str, rng: object) -> np.random.Generator:
     return rng
 
 
+def seeded_rng(name: str, rng: object) -> np.random.Generator:
+    """Return a ``numpy.random.Generator`` from a Generator or an int seed (``numpy.random.default_rng(seed)``):
+    what the functions that draw whole experiments take. ``None`` is refused, so that a run is always
+    reproducible."""
+    if rng is None:
+        raise TypeError(f"{name} must be a numpy.random.Generator or an int seed, got None")
+    return as_rng(name, rng)
+
+
 def as_rng(name: str, rng: object) -> np.random.Generator:
     """Return a ``numpy.random.Generator`` from a Generator, an int seed, or ``None`` (fresh OS entropy).
 

@@ -55,7 +55,7 @@ import numpy as np
 import scipy.linalg
 
 from . import _io
-from ._checks import as_array, as_psd, as_square, as_vector, check_rng, is_sample_period, positive_int
+from ._checks import as_array, as_psd, as_square, as_vector, is_sample_period, positive_int, seeded_rng
 from .gaussian import joint, linear_predict
 from .reference import LinearReference, augmented_state
 
@@ -699,8 +699,8 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
         Number of sampled references (20 in the paper's Fig. 7).
     T : int, optional
         Rollout length in steps; default 30 s, ``round(30 / plant.dt)``.
-    rng : numpy.random.Generator
-        Source of the references, initial states and noise.
+    rng : numpy.random.Generator or int
+        Source (or seed) of the references, initial states and noise.
     pad_Hr : int, optional
         Sample references long enough for this preview length (the zero controller is given
         ``Hr = max(Hr, pad_Hr)``). Sweeps for different ``Hr`` run with the same ``pad_Hr`` and the same seed
@@ -757,7 +757,7 @@ def tune_lq_tracker(plant: Plant, reference: LinearReference, Hr: int, R_grid: o
     if R_grid.size == 0 or np.any(R_grid <= 0):
         raise ValueError(f"R_grid must be a non-empty vector of positive weights [k], got {R_grid}")
     Hr = positive_int("Hr", Hr)
-    rng = check_rng("rng", rng)
+    rng = seeded_rng("rng", rng)
     T = round(30.0 / plant.dt) if T is None else positive_int("T", T)
     sys = plant.linearize() if model is None else model
     c = np.asarray(plant.tracking_output, dtype=float)

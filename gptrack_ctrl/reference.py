@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._checks import as_array, as_psd, as_vector, check_rng, positive_int
+from ._checks import as_array, as_psd, as_vector, positive_int, seeded_rng
 from .gaussian import linear_predict
 
 Array = Any
@@ -237,7 +237,8 @@ class LinearReference:
         ----------
         T : int
             Number of samples (>= 1).
-        rng : numpy.random.Generator
+        rng : numpy.random.Generator or int
+            The generator, or its seed.
         r0 : array_like [p], optional
             Initial sample; drawn from ``N(mean0, cov0)`` when omitted.
 
@@ -246,7 +247,7 @@ class LinearReference:
         ndarray [T, p]
         """
         T = positive_int("T", T)
-        rng = check_rng("rng", rng)
+        rng = seeded_rng("rng", rng)
         r = np.empty((T, self.p))
         r[0] = rng.multivariate_normal(self.mean0, self.cov0, method="eigh") if r0 is None \
             else as_vector("r0", r0, self.p)

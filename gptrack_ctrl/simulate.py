@@ -26,7 +26,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._checks import as_array, as_vector, check_rng, is_sample_period, output_matrix, positive_int
+from ._checks import as_array, as_vector, is_sample_period, nonnegative_float, output_matrix, positive_int, seeded_rng
 from .costs import StageCost, TipTrackingCost, tracking_cost
 from .plants import Plant
 from .reference import LinearReference, cart_position_map
@@ -172,8 +172,8 @@ def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: obje
         Reference trajectory; ``T`` is inferred from its length.
     x0 : array_like [n]
         Initial true state.
-    rng : numpy.random.Generator, optional
-        Source of process noise (``plant.noise_std``) and measurement noise (``measurement_std``). Noise-free
+    rng : numpy.random.Generator or int, optional
+        Source (or seed) of process noise (``plant.noise_std``) and measurement noise (``measurement_std``). Noise-free
         when omitted.
     cost : StageCost or callable, optional
         Stage cost of ``[x; r_k]`` (only ``cost(x)`` is used); default :func:`default_cost` with ``S``.
@@ -198,7 +198,7 @@ def simulate(plant: Plant, ctrl: Controller, reference_samples: object, x0: obje
                          f"got {ref.shape[0]}")
     x = as_vector("x0", x0, plant.n)
     if rng is not None:
-        check_rng("rng", rng)
+        rng = seeded_rng("rng", rng)
     C_y = None if measurement is None else output_matrix("measurement", measurement, plant.n)
     n_y = plant.n if C_y is None else C_y.shape[0]
     sigma_m = plant.noise_std if measurement_std is None else float(measurement_std)
@@ -314,8 +314,9 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
         Number of sampled references (20 in the paper's Fig. 7).
     T : int
         Rollout length in steps (30 s on the cart-pole: ``round(30 / plant.dt)``).
-    rng : numpy.random.Generator
-        Draws a reference seed, an initial state ``x0 ~ N(0, x0_std^2 I)`` and a noise seed per rollout;
+    rng : numpy.random.Generator or int
+        Draws a reference seed, an initial state ``x0 ~ N(0, x0_std^2 I)`` and a noise seed per rollout (an
+        int seeds ``default_rng``);
         every controller replays the same noise, and the references do not depend on the controllers' Hr.
     cost : StageCost or callable, optional
         Stage cost of ``[x; r_k]`` (only ``cost(x)`` is used); default :func:`default_cost` with
@@ -345,7 +346,8 @@ def evaluate(controllers: Mapping[str, Controller] | Sequence[Controller], plant
         raise ValueError("controllers must name at least one controller")
     n_trajectories, T = positive_int("n_trajectories", n_trajectories), positive_int("T", T)
     repeats = positive_int("repeats", repeats)
-    rng = check_rng("rng", rng)
+    rng = seeded_rng("rng", rng)
+    x0_std = nonnegative_float("x0_std", x0_std)
     if reference.n != plant.n:
         raise ValueError(f"reference.S maps to {reference.n} states but the plant has n = {plant.n}")
     cost = default_cost(plant, reference.S) if cost is None else cost

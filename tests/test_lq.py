@@ -525,8 +525,10 @@ def test_tune_picks_the_lowest_cost_and_is_reproducible(cartpole, first_order):
     assert not np.array_equal(s1.table.costs[0], s3.table.costs[0])
     with pytest.raises(ValueError, match="R_grid"):
         tune_lq_tracker(cartpole, first_order, 1, [1e-3, -1.0], rng=np.random.default_rng(0))
+    _, seeded = tune_lq_tracker(cartpole, first_order, 1, grid[1:2], n_trajectories=2, T=30, pad_Hr=3, rng=5)
+    np.testing.assert_array_equal(seeded.table.costs, s1.table.costs)  # an int seeds default_rng
     with pytest.raises(TypeError, match="rng"):
-        tune_lq_tracker(cartpole, first_order, 1, grid, rng=0)
+        tune_lq_tracker(cartpole, first_order, 1, grid, rng=None)
 
 
 def test_tune_scores_each_weight_from_the_initial_spread_it_is_given(cartpole, first_order):

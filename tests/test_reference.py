@@ -150,7 +150,7 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="NaN"):
         LinearReference([[np.nan]], [[1.0]], S)
     with pytest.raises(TypeError, match="Generator"):
-        first_order().sample(10, rng=1)
+        first_order().sample(10, rng=1.5)
 
 
 def test_augmented_state_stacks_current_sample_first():

@@ -92,6 +92,21 @@ def test_evaluate_same_conditions_for_every_controller(setup):
     assert md.splitlines()[0].startswith("| controller") and "| a |" in md
     again = evaluate({"a": ZeroController()}, plant, ref, 3, 15, np.random.default_rng(2))
     np.testing.assert_array_equal(again.costs[0], table.costs[0])
+    seeded = evaluate({"a": ZeroController()}, plant, ref, 3, 15, 2)  # an int seeds default_rng
+    np.testing.assert_array_equal(seeded.costs[0], table.costs[0])
+    with pytest.raises(TypeError, match="Generator or an int seed, got None"):
+        evaluate({"a": ZeroController()}, plant, ref, 3, 15, None)
+
+
+def test_int_seeds_give_the_generator_streams(setup):
+    plant, ref = setup
+    np.testing.assert_array_equal(ref.sample(12, 4), ref.sample(12, np.random.default_rng(4)))
+    r, x0 = ref.sample(20, 1), np.array([0.0, 0.0, 0.05, 0.0])
+    a = simulate(plant, ZeroController(), r, x0, 7)
+    b = simulate(plant, ZeroController(), r, x0, np.random.default_rng(7))
+    np.testing.assert_array_equal(a.x, b.x)
+    with pytest.raises(ValueError, match="non-negative"):
+        ref.sample(12, -1)
 
 
 def test_evaluate_counts_dropped_poles(setup):
@@ -157,7 +172,9 @@ def test_bad_inputs_raise(setup):
     with pytest.raises(ValueError, match="at least one"):
         evaluate({}, plant, ref, 2, 5, np.random.default_rng(0))
     with pytest.raises(TypeError, match="Generator"):
-        evaluate([ZeroController()], plant, ref, 2, 5, rng=3)
+        evaluate([ZeroController()], plant, ref, 2, 5, rng="3")
+    with pytest.raises(ValueError, match="x0_std"):
+        evaluate([ZeroController()], plant, ref, 2, 5, rng=3, x0_std=-1.0)
 
 
 def test_evaluate_names_repeated_reprs_apart(setup):
