@@ -225,12 +225,20 @@ class UnscentedObserver(_Observer):
         self.points = MerweScaledSigmaPoints(n, self.alpha, self.beta, self.kappa)
         circle = self.angles.size > 0
         self.filter = UnscentedKalmanFilter(
-            n, self.n_y, None, lambda x: self.C_y @ x, lambda x, dt, u: np.asarray(step(x, u), dtype=float),
+            n, self.n_y, None, lambda x: self.C_y @ x, lambda x, dt, u: self._transition(x, u),
             self.points, x_mean_fn=self._mean_x if circle else None, residual_x=self._residual_x if circle else None,
             z_mean_fn=self._mean_z if self.output_angles.size else None,
             residual_z=self._residual_z if self.output_angles.size else None)
         self.filter.Q, self.filter.R = self.Q, self.R
         self.reset()
+
+    def _transition(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``step(x, u)`` of one sigma point, checked to be a next state [n]."""
+        x_next = np.asarray(self.step(x, u), dtype=float)
+        if x_next.shape != (self.n,):
+            raise ValueError(f"step(x, u) must return the next state [{self.n}] for a state [{self.n}] (the "
+                             f"observer's n, from C_y), got shape {list(x_next.shape)}")
+        return x_next
 
     def reset(self, x0_mean: object = None) -> None:
         """Restart from the initial belief ``N(x0_mean, x0_std^2 I)`` (``x0_mean = 0`` when omitted)."""
@@ -374,6 +382,10 @@ class OutputFeedback:
 
     def __call__(self, y: object, preview: object) -> np.ndarray:
         """Input ``u`` [m] for the measurement ``y`` [n_y] and the preview [Hr, p]."""
+        if np.shape(y) != (self.observer.n_y,) and np.size(y) == self.observer.n:
+            raise ValueError(f"OutputFeedback got {self.observer.n} values, the plant state, where its observer "
+                             f"takes the measurement y [{self.observer.n_y}]: run it with measurement=C_y "
+                             "(simulate, evaluate)")
         x_hat = self.observer.update(y)
         u = np.atleast_1d(np.asarray(self.controller(x_hat, preview), dtype=float))
         if self.u_max is not None:

@@ -500,7 +500,7 @@ class SelfTuningRegulator:
             raise ValueError(f"warm_start must be None or 'lq', got {warm_start!r}")
         horizon, x0_std = setting("horizon", horizon), setting("x0_std", x0_std)
         for name, val in (("horizon", horizon), ("initial_seconds", initial_seconds),
-                          ("rollout_seconds", rollout_seconds), ("x0_std", x0_std)):
+                          ("rollout_seconds", rollout_seconds), ("x0_std", x0_std), ("sigma_c", sigma_c)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be positive, got {val}")
         self.plant, self.reference, self.Hr = plant, reference, positive_int("Hr", Hr)

@@ -318,6 +318,8 @@ def test_bad_measurement_matrices_and_noise_are_rejected(cartpole_lq):
         KalmanObserver(sys, C_XTHETA, measurement_std=0.01, x0_std=0.0)
     with pytest.raises(ValueError, match="angles"):
         UnscentedObserver(plant.step, C_XTHETA, measurement_std=0.01, angles=[4])
+    with pytest.raises(ValueError, match=r"step\(x, u\) must return the next state \[4\].*got shape \[2\]"):
+        UnscentedObserver(lambda x, u: x[:2], C_XTHETA, measurement_std=0.01).predict([0.0])
     with pytest.raises(TypeError, match="discrete-time"):
         KalmanObserver(control.ss(sys.A, sys.B, sys.C, sys.D), C_XTHETA, measurement_std=0.01)
     obs = KalmanObserver(sys, C_XTHETA, measurement_std=0.01)
@@ -325,5 +327,7 @@ def test_bad_measurement_matrices_and_noise_are_rejected(cartpole_lq):
         obs.update(np.zeros(4))
     with pytest.raises(ValueError, match="the controller acts on n = 4 states, the observer estimates n = 3"):
         OutputFeedback(lq, UnscentedObserver(plant.step, np.eye(3), measurement_std=0.01))
+    with pytest.raises(ValueError, match="run it with measurement=C_y"):
+        evaluate([OutputFeedback(lq, obs)], plant, ref, 1, 5, 0)
     with pytest.raises(ValueError, match=r"measurement must have shape \[\*, 4\]"):
         simulate(plant, lq, ref.sample(5, np.random.default_rng(0)), np.zeros(4), measurement=np.eye(3))

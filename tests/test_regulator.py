@@ -524,6 +524,9 @@ def test_bad_inputs_raise(problem):
         SelfTuningRegulator(plant, ref, 1, policy="cubic")
     with pytest.raises(ValueError, match="horizon must be positive"):
         SelfTuningRegulator(plant, ref, 1, horizon=-1.0)
+    for sigma_c in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError, match="sigma_c must be positive"):
+            SelfTuningRegulator(plant, ref, 1, sigma_c=sigma_c)
     with pytest.raises(ValueError, match="search_workers"):
         SelfTuningRegulator(plant, ref, 1, search_workers=0)
     with pytest.raises(ValueError, match="maps to 6 states"):
