@@ -207,7 +207,8 @@ class LinearReference:
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be positive, got {val}")
         if start not in ("zero", "stationary"):
-            raise ValueError(f"start must be 'zero' or 'stationary', got {start!r}")
+            raise ValueError(f"start must be 'zero' or 'stationary', got {start!r} (a sinusoid cannot start at rest: "
+                             "'zero' is zero phase, position 0 with a random rate)")
         c, s = np.cos(omega * dt), np.sin(omega * dt)
         A_f = np.array([[c, s / omega], [-omega * s, c]])
         random_phase = np.diag([amplitude_std**2, (omega * amplitude_std) ** 2])

@@ -38,6 +38,11 @@ class CartPole(LagrangianPlant):
         Gravity in m/s^2.
     dt, u_max, noise_std : float
         See :class:`~gptrack_ctrl.plants.base.Plant`.
+
+    Attributes
+    ----------
+    M, m_pole, l, b, g : float
+        The constants; the pole mass is ``m_pole``, because ``m`` is the number of inputs (1) on every plant.
     """
 
     state_names = ("x", "xdot", "theta", "thetadot")
