@@ -4,7 +4,8 @@ Every variant is fitted for the same preview horizons and seeds and evaluated on
 ``baselines/figure7.py`` (whose tasks it reuses: a fit or LQ tuning already in the Figure 7 records is not run
 again). The table gives, per variant and Hr, the learned/LQ cost ratio of each seed (LQ: the best-R
 receding-horizon tracker), the falls on references from rest and on large initial steps, and the median wall
-time of ``fit`` (its first fit of each shape in a worker includes the JAX compilation).
+time of ``fit`` (its first fit of each shape in a worker includes the JAX compilation). Every finished task is
+appended to ``OUT/records.jsonl``; the table is ``OUT/ablation.md`` (printed).
 
     python baselines/ablation.py --jobs 2                              # Hr 1 4 7, seeds 0 1 2, all variants
     python baselines/ablation.py --variants "one random run" --seeds 0
@@ -19,6 +20,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from arguments import nonnegative_int, positive_int
 from figure7 import MAX_TASKS_PER_CHILD, _key, build_tasks, load_records, run_record
 
 from gptrack_ctrl.sweep import make_executor, run_tasks
@@ -128,16 +130,16 @@ def variant_tasks(name: str, Hr: list[int], seeds: list[int]) -> list[dict]:
     return build_tasks(sweep_arguments(Hr, seeds, policy), options)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--Hr", type=int, nargs="+", default=[1, 4, 7])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=[1, 4, 7])
+    ap.add_argument("--seeds", type=nonnegative_int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--jobs", type=positive_int, default=2)
     ap.add_argument("--scheduler", metavar="ADDRESS", default=None)
     ap.add_argument("--figure7", default="results/figure7", help="Figure 7 output folder whose records to reuse")
     ap.add_argument("--out", default="results/ablation")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jsonl = out / "records.jsonl"

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from arguments import positive_int
 from figure7 import HORIZON_SECONDS, LQ_NAMES, learned_controller, load_records
 from matplotlib.ticker import MaxNLocator
 from other_plants import PLANTS, problem
@@ -165,10 +166,10 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--figure7", required=True,
                     help="output folder of a baselines/figure7.py or other_plants.py run (its records.jsonl)")
-    ap.add_argument("--repeats", type=int, default=10, help="runs per reference (10)")
-    ap.add_argument("--Hr", type=int, nargs="+", default=None, help="preview horizons (all in the records)")
+    ap.add_argument("--repeats", type=positive_int, default=10, help="runs per reference (10)")
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=None, help="preview horizons (all in the records)")
     ap.add_argument("--policies", nargs="*", default=None, help="learned policies (all in the records)")
-    ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")
+    ap.add_argument("--jobs", type=positive_int, default=2, help="local worker processes (2; 1 = in this process)")
     ap.add_argument("--out", default=None, help="output folder (FIGURE7/hazard)")
     return ap
 
@@ -176,8 +177,6 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
-    if args.repeats < 1 or args.jobs < 1:
-        ap.error("need repeats >= 1 and jobs >= 1")
     records = [tracker_record(r) for r in load_records(Path(args.figure7) / "records.jsonl")
                if r["kind"] in ("lq", "learned")]
     records = [r for r in records if (args.Hr is None or r["Hr"] in args.Hr)

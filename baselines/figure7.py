@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from arguments import nonnegative_int, positive_float, positive_int
 from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
@@ -337,23 +338,26 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 # ---------------------------------------------------------------------------------------------- main
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
     ap.add_argument("--policies", nargs="*", default=list(FIGURE_POLICIES), choices=POLICIES,
                     help="learned policy structures (default: the learner's linear and quadratic ones, "
                          f"{' and '.join(FIGURE_POLICIES)}; also the paper's sine ones and the clipped ones); "
                          "none: LQ only")
-    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
-    ap.add_argument("--iterations", type=int, default=8, help="learning iterations after the random inputs (8)")
-    ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2; 1 = in this process)")
+    ap.add_argument("--seeds", type=nonnegative_int, nargs="*", default=[0, 1, 2, 3, 4], help="learning seeds (0..4)")
+    ap.add_argument("--iterations", type=nonnegative_int, default=8,
+                    help="learning iterations after the random inputs (8)")
+    ap.add_argument("--jobs", type=positive_int, default=2, help="local worker processes (2; 1 = in this process)")
     ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
                     help="run on this Dask scheduler instead of local processes")
     ap.add_argument("--nmpc", nargs="*", choices=COSTS, default=None,
                     help="add NMPC with the best LQ H=20 weight: alone, the quadratic (LQ) objective as a third "
                          "line (about 1 min per Hr); with costs, a line for each ('tip': the evaluation's cost, "
                          "about 2-3 min per Hr)")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
-    ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference in s (30)")
-    ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation references")
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=positive_float, default=30.0,
+                    help="length of each evaluation reference in s (30)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=12345,
+                    help="seed of the LQ tuning and evaluation references")
     ap.add_argument("--learner-options", metavar="JSON", default="{}",
                     help="JSON dict of keyword arguments for SelfTuningRegulator (ablations)")
     ap.add_argument("--out", default="results/figure7", help="output folder (results/figure7)")
@@ -401,11 +405,11 @@ def main(argv: list[str] | None = None) -> int:
     args.nmpc = nmpc_costs(args.nmpc)
     out = Path(args.out)
     if args.replot:
+        if not (out / "figure7.json").exists():
+            ap.error(f"--replot needs {out / 'figure7.json'}, the summary of an earlier run")
         saved = json.loads((out / "figure7.json").read_text())
         summarise(saved["records"], saved["args"], out)
         return 0
-    if min(args.Hr) < 1 or args.n_eval < 1 or args.seconds <= 0 or args.iterations < 0 or args.jobs < 1:
-        ap.error("need Hr >= 1, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
     if args.policies and not args.seeds:
         ap.error("--seeds is empty but --policies asks for learned trackers")
     options = learner_options(ap, args.learner_options)

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from arguments import nonnegative_int, positive_float, positive_int
 from figure7 import check_learner, learner_options
 
 from gptrack_ctrl.cli import paper_problem
@@ -316,23 +317,26 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--policies", nargs="*", default=["saturated-quadratic"], choices=POLICIES,
                     help="learned policies (saturated-quadratic, the learner's default: clipped at u_max, the LQ "
                          "law designed on the GP model; quadratic: the paper's sine, by policy search)")
-    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
-    ap.add_argument("--iterations", type=int, default=None, help="learning iterations (the learner's default)")
+    ap.add_argument("--seeds", type=nonnegative_int, nargs="*", default=[0, 1, 2])
+    ap.add_argument("--iterations", type=nonnegative_int, default=None,
+                    help="learning iterations (the learner's default)")
     ap.add_argument("--learner-options", metavar="JSON", default="{}",
                     help="extra SelfTuningRegulator keywords, e.g. '{\"n_inducing\": 200}'")
     ap.add_argument("--nmpc", action="store_true", help="also NMPC with the best LQ R (horizon 20 steps)")
-    ap.add_argument("--nmpc-tail", type=int, default=80,
+    ap.add_argument("--nmpc-tail", type=nonnegative_int, default=80,
                     help="steps of the LQ law whose value matrix is the NMPC's terminal cost (80: with the 20 "
                          "NMPC steps, the LQ's 100; 0: no terminal cost)")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
-    ap.add_argument("--seconds", type=float, default=20.0, help="length of each reference in s (20)")
-    ap.add_argument("--x0-std", type=float, default=0.01, help="std of the evaluation start about upright (0.01)")
-    ap.add_argument("--eval-seed", type=int, default=808, help="seed of the LQ tuning and evaluation references")
-    ap.add_argument("--repeats", type=int, default=1,
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=positive_float, default=20.0, help="length of each reference in s (20)")
+    ap.add_argument("--x0-std", type=positive_float, default=0.01,
+                    help="std of the evaluation start about upright (0.01)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=808,
+                    help="seed of the LQ tuning and evaluation references")
+    ap.add_argument("--repeats", type=positive_int, default=1,
                     help="also evaluate every controller this many times per reference with independent noise (1: no)")
-    ap.add_argument("--other-references", type=int, nargs="*", default=[], metavar="EVAL_SEED",
+    ap.add_argument("--other-references", type=nonnegative_int, nargs="*", default=[], metavar="EVAL_SEED",
                     help="also evaluate every controller on the reference sets of these evaluation seeds")
-    ap.add_argument("--jobs", type=int, default=1, help="local worker processes (1 = in this process)")
+    ap.add_argument("--jobs", type=positive_int, default=1, help="local worker processes (1 = in this process)")
     ap.add_argument("--out", default="results/figure8")
     ap.add_argument("--replot", action="store_true", help="only redraw from OUT/figure8.json")
     return ap
@@ -343,13 +347,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.replot:
+        if not (out / "figure8.json").exists():
+            ap.error(f"--replot needs {out / 'figure8.json'}, the summary of an earlier run")
         records = json.loads((out / "figure8.json").read_text())["records"]
     else:
         options = learner_options(ap, args.learner_options)
         check_learner(ap, "double", args.policies, options)
         out.mkdir(parents=True, exist_ok=True)
-        if args.repeats < 1:
-            ap.error(f"--repeats must be >= 1, got {args.repeats}")
         common = {"n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed, "x0_std": args.x0_std,
                   "repeats": args.repeats, "other_seeds": tuple(args.other_references)}
         print("tuning the LQ baseline ...", flush=True)

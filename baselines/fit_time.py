@@ -10,7 +10,8 @@ Writes ``OUT/fit_time.md`` (printed) and ``OUT/fit_time.json``.
 
     python baselines/fit_time.py                                  # Hr 1 4 7 x seeds 0 1, default learner
     python baselines/fit_time.py --search-workers 1 --out results/fit_time_serial   # searches one after the other
-    python baselines/fit_time.py --Hr 4 --seeds 0 --iterations 1 --learner-options '{"opt_maxiter": 5}'  # smoke
+    python baselines/fit_time.py --Hr 4 --seeds 0 --iterations 1 --learner-options '{"opt_maxiter": 5}' \
+        --out /tmp/fit_time                                       # smoke test
 """
 
 from __future__ import annotations
@@ -24,11 +25,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from figure7 import learner_options
+from arguments import nonnegative_int, positive_int
+from figure7 import check_learner, learner_options
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
-from gptrack_ctrl.regulator import SelfTuningRegulator
+from gptrack_ctrl.regulator import POLICIES, SelfTuningRegulator
 
 
 def fit_once(Hr: int, seed: int, iterations: int, search_workers: int | None, policy: str | None,
@@ -59,20 +61,18 @@ def table(records: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--Hr", type=int, nargs="+", default=[1, 4, 7], help="preview lengths (1 4 7)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="fit seeds (0 1)")
-    ap.add_argument("--iterations", type=int, default=8, help="learning iterations (8, the paper's)")
-    ap.add_argument("--policy", default=None, help="policy kind (the plant's default)")
-    ap.add_argument("--search-workers", type=int, default=None,
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=[1, 4, 7], help="preview lengths (1 4 7)")
+    ap.add_argument("--seeds", type=nonnegative_int, nargs="+", default=[0, 1], help="fit seeds (0 1)")
+    ap.add_argument("--iterations", type=nonnegative_int, default=8, help="learning iterations (8, the paper's)")
+    ap.add_argument("--policy", default=None, choices=POLICIES, help="policy kind (the plant's default)")
+    ap.add_argument("--search-workers", type=positive_int, default=None,
                     help="threads for the policy searches of an iteration (default: one per search, up to the CPUs)")
     ap.add_argument("--learner-options", default="{}",
                     help="JSON object of further SelfTuningRegulator keywords (none: the default learner)")
     ap.add_argument("--out", type=Path, default=Path("results/fit_time"))
     args = ap.parse_args(argv)
-    if min(args.Hr) < 1 or min(args.seeds) < 0 or args.iterations < 0 or \
-            (args.search_workers is not None and args.search_workers < 1):
-        ap.error("need Hr >= 1, seeds >= 0, iterations >= 0, search-workers >= 1")
     options = learner_options(ap, args.learner_options, ("policy", "progress", "search_workers"))
+    check_learner(ap, "cartpole", [args.policy], options, min(args.Hr))
     enable_compilation_cache()
     args.out.mkdir(parents=True, exist_ok=True)
     command = shlex.join(["python", "baselines/fit_time.py", *(sys.argv[1:] if argv is None else argv)])

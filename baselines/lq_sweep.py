@@ -22,6 +22,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+from arguments import nonnegative_int, positive_float, positive_int
 
 from gptrack_ctrl.lq import LQSweep, tune_lq_tracker
 from gptrack_ctrl.plants import CartPole
@@ -31,14 +32,14 @@ from gptrack_ctrl.reference import LinearReference, cart_position_map
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny run: 3 references of 6 s, 5 weights")
-    ap.add_argument("--seed", type=int, default=2011, help="seed of the references, x0 and noise")
-    ap.add_argument("--n-trajectories", type=int, default=None, help="references per evaluation (20)")
-    ap.add_argument("--seconds", type=float, default=None, help="length of each reference in s (30)")
-    ap.add_argument("--horizon-seconds", type=float, default=3.0, help="receding horizon in s (3)")
-    ap.add_argument("--hr-max", type=int, default=7, help="largest preview length (7)")
+    ap.add_argument("--seed", type=nonnegative_int, default=2011, help="seed of the references, x0 and noise")
+    ap.add_argument("--n-trajectories", type=positive_int, default=None, help="references per evaluation (20)")
+    ap.add_argument("--seconds", type=positive_float, default=None, help="length of each reference in s (30)")
+    ap.add_argument("--horizon-seconds", type=positive_float, default=3.0, help="receding horizon in s (3)")
+    ap.add_argument("--hr-max", type=positive_int, default=7, help="largest preview length (7)")
     ap.add_argument("--grid", type=float, nargs=3, metavar=("LOG10_MIN", "LOG10_MAX", "N"), default=None,
                     help="R grid numpy.logspace(min, max, N); default -4 0 17 (quarter decades)")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes (one sweep per task)")
+    ap.add_argument("--jobs", type=positive_int, default=1, help="worker processes (one sweep per task)")
     ap.add_argument("--sweeps", action="store_true", help="also print every R sweep")
     ap.add_argument("--progress", action="store_true", help="progress bars")
     return ap
@@ -55,7 +56,11 @@ def _sweep(task: tuple[int, int | None, np.ndarray, int, int, int, int, bool]) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.grid is not None and not (args.grid[0] < args.grid[1] and args.grid[2] >= 1
+                                      and float(args.grid[2]).is_integer()):
+        ap.error(f"--grid needs LOG10_MIN < LOG10_MAX and a whole N >= 1, got {args.grid}")
     plant = CartPole()
     n_traj = args.n_trajectories or (3 if args.quick else 20)
     seconds = args.seconds or (6.0 if args.quick else 30.0)

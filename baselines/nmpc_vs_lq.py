@@ -25,6 +25,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from arguments import nonnegative_int, positive_float, positive_int
 from threadpoolctl import threadpool_limits
 
 from gptrack_ctrl.cli import paper_problem
@@ -49,17 +50,18 @@ def _rows(table: EvaluationTable, base: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--Hr", type=int, default=3, help="preview length (3)")
-    ap.add_argument("--R", type=float, default=BEST_R_HR3, help="input weight (1.78e-3, best LQ H=20 at Hr = 3)")
-    ap.add_argument("--horizon", type=int, default=20, help="LQ and NMPC horizon in steps (20 = 3 s)")
+    ap.add_argument("--Hr", type=positive_int, default=3, help="preview length (3)")
+    ap.add_argument("--R", type=positive_float, default=BEST_R_HR3,
+                    help="input weight (1.78e-3, best LQ H=20 at Hr = 3)")
+    ap.add_argument("--horizon", type=positive_int, default=20, help="LQ and NMPC horizon in steps (20 = 3 s)")
     ap.add_argument("--costs", nargs="+", default=list(COSTS), choices=COSTS, help="NMPC objectives (both)")
-    ap.add_argument("--tip-R-scales", type=float, nargs="+", default=[1.0, 2.0],
+    ap.add_argument("--tip-R-scales", type=positive_float, nargs="+", default=[1.0, 2.0],
                     help="input weights of the tip-cost NMPC as multiples of R (1 2)")
-    ap.add_argument("--substeps", type=int, default=3,
+    ap.add_argument("--substeps", type=positive_int, default=3,
                     help="RK4 substeps of the NMPC prediction model (3; the plant integrates with 75)")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
-    ap.add_argument("--seconds", type=float, default=30.0, help="length of each reference in s (30)")
-    ap.add_argument("--eval-seed", type=int, default=12345, help="Figure 7's evaluation seed (12345)")
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=positive_float, default=30.0, help="length of each reference in s (30)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=12345, help="Figure 7's evaluation seed (12345)")
     ap.add_argument("--terminal", action="store_true",
                     help="add the quadratic NMPC with the infinite-horizon LQ value as terminal cost")
     ap.add_argument("--out", default="results/nmpc_vs_lq", help="output folder (results/nmpc_vs_lq)")

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from arguments import nonnegative_int, positive_float, positive_int
 from figure7 import (
     HORIZON_SECONDS,
     MAX_TASKS_PER_CHILD,
@@ -65,6 +66,17 @@ def problem(params: dict[str, float]) -> tuple[CartPole, LinearReference]:
     """The cart-pole ``CartPole(**params)`` and the paper's reference law for it (stationary std ``l``)."""
     plant = CartPole(**params)
     return plant, LinearReference.first_order(0.98, plant.l, cart_position_map(plant.n))
+
+
+def check_plants_learner(ap: argparse.ArgumentParser, plants: list[str], options: dict, Hr: int) -> None:
+    """Build the learner on each plant once, so that a misspelt or rejected ``--learner-options`` entry is a usage
+    error before any work starts."""
+    for name in plants:
+        cartpole, reference = problem(PLANTS[name])
+        try:
+            SelfTuningRegulator(cartpole, reference, Hr, progress=False, **options)
+        except (TypeError, ValueError) as exc:
+            ap.error(f"--learner-options rejected by SelfTuningRegulator on the {name} plant: {exc}")
 
 
 def lq_task(plant: str, Hr: int, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:
@@ -166,21 +178,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plants", nargs="+", default=[p for p in PLANTS if p != "paper"], choices=list(PLANTS),
                     help="plants (default: all but the paper's, which Figure 7 covers)")
-    ap.add_argument("--Hr", type=int, nargs="+", default=[1, 4, 7], help="preview lengths (1 4 7)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="fit seeds (0 1 2)")
-    ap.add_argument("--iterations", type=int, default=8, help="learning iterations (8)")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references per set (20)")
-    ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation run (30 s)")
-    ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the references (Figure 7's)")
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=[1, 4, 7], help="preview lengths (1 4 7)")
+    ap.add_argument("--seeds", type=nonnegative_int, nargs="+", default=[0, 1, 2], help="fit seeds (0 1 2)")
+    ap.add_argument("--iterations", type=nonnegative_int, default=8, help="learning iterations (8)")
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references per set (20)")
+    ap.add_argument("--seconds", type=positive_float, default=30.0, help="length of each evaluation run (30 s)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=12345, help="seed of the references (Figure 7's)")
     ap.add_argument("--learner-options", default="{}", help="JSON object of SelfTuningRegulator keywords")
-    ap.add_argument("--jobs", type=int, default=2, help="local worker processes (2)")
+    ap.add_argument("--jobs", type=positive_int, default=2, help="local worker processes (2)")
     ap.add_argument("--resume", action="store_true", help="skip the tasks already in OUT/records.jsonl")
     ap.add_argument("--out", type=Path, default=Path("results/other_plants"))
     args = ap.parse_args(argv)
-    if min(args.Hr) < 1 or min(args.seeds) < 0 or args.n_eval < 1 or args.seconds <= 0 or args.iterations < 0 \
-            or args.jobs < 1:
-        ap.error("need Hr >= 1, seeds >= 0, n-eval >= 1, seconds > 0, iterations >= 0, jobs >= 1")
     options = learner_options(ap, args.learner_options, ("progress", "search_workers"))
+    check_plants_learner(ap, args.plants, options, min(args.Hr))
     args.out.mkdir(parents=True, exist_ok=True)
     jsonl = args.out / "records.jsonl"
     tasks = build_tasks(args, options)

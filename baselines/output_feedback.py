@@ -18,10 +18,11 @@ the noisy full state (std 0.01 per state, today's default):
 Every ratio is against the same tracker with the full state; the ``/ best LQ`` column divides by the best
 full-state LQ tracker instead.
 
-Double cart-pole (``--plant double``): ``y = [x, theta1, theta2] + v``, Figure 8's protocol (receding horizon
-100 steps, R on ``logspace(-4, 0, 9)`` tuned on seed 7, sinusoid references of 20 s from seed 8, starts
-``x0 ~ N(0, 0.01^2 I)``, which is also the observers' initial belief), LQ + KF and LQ + UKF, and the LQ re-tuned
-with each observer on ``logspace(-2, 0, 5)``.
+Double cart-pole (``--plant double``): ``y = [x, theta1, theta2] + v``, a protocol like Figure 8's (receding
+horizon 100 steps, sinusoid references of 20 s, starts ``x0 ~ N(0, 0.01^2 I)``, which is also the observers'
+initial belief) with its own grid and seeds: R on ``logspace(-4, 0, 9)`` tuned on seed 7, references from seed 8
+(``baselines/figure8.py`` tunes on ``logspace(-3, -1, 9)`` and seed 808, evaluates on 809): LQ + KF and LQ + UKF,
+and the LQ re-tuned with each observer on ``logspace(-2, 0, 5)``.
 
 The Kalman filter is re-tuned together with its process-noise std (``KF_PROCESS_STDS``: the plant's 0.01 and
 larger values, which stand for the error of the linear model when the pole swings); the best pair on the tuning
@@ -43,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from arguments import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
@@ -111,12 +113,14 @@ def row(name: str, full: EvaluationTable, full_name: str, of: EvaluationTable, o
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plant", choices=tuple(PROTOCOL), default="cartpole")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
-    ap.add_argument("--seconds", type=float, default=None, help="reference length in s (30 cart-pole, 20 double)")
-    ap.add_argument("--eval-seed", type=int, default=None,
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=positive_float, default=None,
+                    help="reference length in s (30 cart-pole, 20 double)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=None,
                     help="tuning seed; the evaluation uses the next one (12345 cart-pole as Figure 7; 7 double)")
-    ap.add_argument("--learned-seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds of the learned fits (0 1 2)")
-    ap.add_argument("--input-weights", type=float, nargs="+", default=list(INPUT_WEIGHTS),
+    ap.add_argument("--learned-seeds", type=nonnegative_int, nargs="+", default=[0, 1, 2],
+                    help="seeds of the learned fits (0 1 2)")
+    ap.add_argument("--input-weights", type=nonnegative_float, nargs="+", default=list(INPUT_WEIGHTS),
                     help=f"the learners' input weights rho (default {' '.join(map(str, INPUT_WEIGHTS))}: the "
                          "default learner, and one fitted for output feedback)")
     ap.add_argument("--no-learned", action="store_true", help="LQ pairs only")

@@ -50,6 +50,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from arguments import nonnegative_float, nonnegative_int, positive_float, positive_int
 from figure7 import HORIZON_SECONDS, load_records
 from scipy.optimize import minimize
 
@@ -321,8 +322,9 @@ def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list
 
 
 def figure7_ratios(path: Path) -> dict[tuple[int, str], list[float]]:
-    """Learned/LQ H=20 ratios per (Hr, policy) from a ``figure7.py`` ``records.jsonl``, if there is one."""
-    recs = load_records(path)
+    """Learned/LQ H=20 ratios per (Hr, policy) from a ``figure7.py`` run (its output folder or its
+    ``records.jsonl``), if there is one."""
+    recs = load_records(path / "records.jsonl" if path.is_dir() else path)
     lq = {r["Hr"]: r["mean"] for r in recs if r.get("kind") == "lq" and r.get("controller") == "LQ H=20"}
     out: dict[tuple[int, str], list[float]] = {}
     for r in recs:
@@ -334,31 +336,33 @@ def figure7_ratios(path: Path) -> dict[tuple[int, str], list[float]]:
 def main(argv: list[str] | None = None) -> int:
     """Run the searches asked for (skipping finished ones) and write the table of every run like them."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--Hr", type=int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
+    ap.add_argument("--Hr", type=positive_int, nargs="+", default=list(range(1, 8)), help="preview horizons (1..7)")
     ap.add_argument("--policies", nargs="+", default=["linear"],
                     choices=["linear", "quadratic", "saturated", "nested-saturated"],
                     help="policy classes searched (linear; saturated: clipped at u_max, starts at the LQ law itself; "
                          "nested-saturated: that law split into a nested saturation)")
-    ap.add_argument("--n-train", type=int, default=20, help="training rollouts (20: the LQ tuning references)")
-    ap.add_argument("--n-train-steps", type=int, default=0,
+    ap.add_argument("--n-train", type=positive_int, default=20, help="training rollouts (20: the LQ tuning references)")
+    ap.add_argument("--n-train-steps", type=nonnegative_int, default=0,
                     help="further training rollouts with large initial steps (r_0 from the stationary law; 0)")
-    ap.add_argument("--train-seconds", type=float, default=30.0, help="length of each training rollout (30 s)")
-    ap.add_argument("--n-eval", type=int, default=20, help="evaluation references (20)")
-    ap.add_argument("--seconds", type=float, default=30.0, help="length of each evaluation reference (30 s)")
-    ap.add_argument("--eval-seed", type=int, default=12345, help="seed of the LQ tuning and evaluation (12345)")
-    ap.add_argument("--Hr-max", type=int, default=7, help="references padded to this preview, as in figure7.py")
-    ap.add_argument("--maxiter", type=int, default=200, help="L-BFGS-B iterations (200)")
-    ap.add_argument("--angle-weight", type=float, default=0.0,
+    ap.add_argument("--train-seconds", type=positive_float, default=30.0, help="length of each training rollout (30 s)")
+    ap.add_argument("--n-eval", type=positive_int, default=20, help="evaluation references (20)")
+    ap.add_argument("--seconds", type=positive_float, default=30.0, help="length of each evaluation reference (30 s)")
+    ap.add_argument("--eval-seed", type=nonnegative_int, default=12345,
+                    help="seed of the LQ tuning and evaluation (12345)")
+    ap.add_argument("--Hr-max", type=positive_int, default=7,
+                    help="references padded to this preview, as in figure7.py")
+    ap.add_argument("--maxiter", type=positive_int, default=200, help="L-BFGS-B iterations (200)")
+    ap.add_argument("--angle-weight", type=nonnegative_float, default=0.0,
                     help="weight of the near-fall penalty max(0, |angle| - margin)^2 in the search (0: none)")
-    ap.add_argument("--angle-margin", type=float, default=0.6, help="angle (rad) where the penalty starts (0.6)")
-    ap.add_argument("--figure7", default="results/figure7/records.jsonl",
-                    help="figure7.py records whose learned ratios are shown beside the ceiling")
+    ap.add_argument("--angle-margin", type=nonnegative_float, default=0.6,
+                    help="angle (rad) where the penalty starts (0.6)")
+    ap.add_argument("--figure7", default="results/figure7",
+                    help="a figure7.py output folder (or its records.jsonl) whose learned ratios are shown beside "
+                         "the ceiling (results/figure7)")
     ap.add_argument("--out", default="results/policy_ceiling", help="output folder (results/policy_ceiling)")
     args = ap.parse_args(argv)
     if args.angle_weight < 0 or (args.angle_weight > 0 and not 0 < args.angle_margin < np.pi / 2):
         ap.error("need --angle-weight >= 0 and --angle-margin in (0, pi/2)")
-    if args.n_train_steps < 0:
-        ap.error("need --n-train-steps >= 0")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records_path = out / "records.jsonl"

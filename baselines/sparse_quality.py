@@ -17,6 +17,7 @@ import argparse
 import time
 
 import numpy as np
+from arguments import nonnegative_int, positive_int
 
 from gptrack_ctrl.cli import paper_problem
 from gptrack_ctrl.compilation_cache import enable_compilation_cache
@@ -29,6 +30,15 @@ from gptrack_ctrl.regulator import SelfTuningRegulator, _RandomInputs
 from gptrack_ctrl.simulate import simulate
 
 MODELS = ("exact", "random:100", "random:200", "upright:100", "recent:100", "optimised:100")
+
+
+def model_kind(text: str) -> str:
+    """``--models`` entry: ``exact`` or ``NAME:M`` with ``NAME`` one of random, upright, recent, optimised and a
+    whole ``M >= 1`` (an argparse type, so a misspelt one stops the script before the data collection)."""
+    name, _, M = text.partition(":")
+    if text == "exact" or (name in ("random", "upright", "recent", "optimised") and M.isdigit() and int(M) >= 1):
+        return text
+    raise argparse.ArgumentTypeError(f"must be 'exact' or random|upright|recent|optimised:M with M >= 1, got {text!r}")
 
 
 def fit_model(kind: str, X: np.ndarray, Y: np.ndarray) -> GPModel:
@@ -44,16 +54,15 @@ def fit_model(kind: str, X: np.ndarray, Y: np.ndarray) -> GPModel:
         return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=M, optimize_inducing=name == "optimised")
     if name == "upright":
         return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[np.argsort(np.abs(X[:, [1, 3]]).max(1))[:M]])
-    if name == "recent":
-        return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[-M:])
-    raise ValueError(f"unknown model {kind!r}: one of {MODELS}")
+    return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[-M:])  # recent
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--models", nargs="+", default=list(MODELS))
-    ap.add_argument("--lq-rollouts", type=int, default=6)
-    ap.add_argument("--mc", type=int, default=100, help="Monte Carlo rollouts of the true cost")
+    ap.add_argument("--models", type=model_kind, nargs="+", default=list(MODELS),
+                    help=f"dynamics models to compare (default {' '.join(MODELS)})")
+    ap.add_argument("--lq-rollouts", type=nonnegative_int, default=6)
+    ap.add_argument("--mc", type=positive_int, default=100, help="Monte Carlo rollouts of the true cost")
     args = ap.parse_args(argv)
     enable_compilation_cache()
     plant, reference, Hr = paper_problem("double")

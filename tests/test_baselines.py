@@ -381,3 +381,37 @@ def test_other_plants_runs_end_to_end_at_a_tiny_size_and_resumes(tmp_path, capsy
         np.testing.assert_array_equal(r["rest"]["costs"][::2], record["costs"])
     table = (tmp_path / "hazard" / "hazard.md").read_text()
     assert "| heavy pole | 1 | LQ H=20 | - |" in table and "| heavy pole | 1 | nested-saturated | 0 |" in table
+
+
+@pytest.mark.parametrize(("name", "argv", "message"), [
+    ("figure7", ["--seeds", "-1"], "argument --seeds: must be >= 0, got -1"),
+    ("figure7", ["--seconds", "0"], "argument --seconds: must be a positive number"),
+    ("figure8", ["--jobs", "0"], "argument --jobs: must be >= 1, got 0"),
+    ("ablation", ["--Hr", "0"], "argument --Hr: must be >= 1, got 0"),
+    ("lq_sweep", ["--grid", "-4", "0", "0"], "--grid needs LOG10_MIN < LOG10_MAX and a whole N >= 1"),
+    ("fit_time", ["--learner-options", '{"bogus": 1}'], "rejected by SelfTuningRegulator"),
+    ("other_plants", ["--learner-options", '{"bogus": 1}'], "rejected by SelfTuningRegulator on the"),
+    ("sparse_quality", ["--models", "random:abc"], "argument --models: must be 'exact' or"),
+])
+def test_bad_arguments_are_usage_errors_before_any_work(name, argv, message, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        import_baseline(name).main([*argv, "--out", str(out)] if name not in ("lq_sweep", "sparse_quality") else argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()  # nothing written
+
+
+def test_replot_without_a_summary_is_a_usage_error(tmp_path, capsys):
+    for name in ("figure7", "figure8"):
+        with pytest.raises(SystemExit):
+            import_baseline(name).main(["--replot", "--out", str(tmp_path)])
+        assert f"--replot needs {tmp_path / (name + '.json')}" in capsys.readouterr().err
+
+
+def test_policy_ceiling_reads_the_figure7_records_from_the_folder_or_the_file(tmp_path):
+    ceiling = import_baseline("policy_ceiling")
+    records = [{"kind": "lq", "controller": "LQ H=20", "Hr": 2, "mean": 0.2},
+               {"kind": "learned", "controller": "nested-saturated", "Hr": 2, "mean": 0.18, "options": {}}]
+    (tmp_path / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    expected = {(2, "nested-saturated"): [pytest.approx(0.9)]}
+    assert ceiling.figure7_ratios(tmp_path) == expected == ceiling.figure7_ratios(tmp_path / "records.jsonl")
