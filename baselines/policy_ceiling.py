@@ -241,7 +241,7 @@ def ceiling_task(Hr: int, kind: str, args: argparse.Namespace) -> dict[str, Any]
     theta0 = {"linear": start.params, "quadratic": QuadraticPolicy.from_linear(start).params,
               "saturated": SaturatedLinearPolicy.from_lq(lq).params,
               "nested-saturated": NestedSaturatedPolicy.from_linear(  # split as the learner splits it
-                  SaturatedLinearPolicy.from_lq(lq), inner).params,
+                  SaturatedLinearPolicy.from_lq(lq), inner, args.nested_c).params,
               }[kind]
     rollouts = draw_rollouts(plant, reference, args.n_train, T_train, Hr, np.random.default_rng(args.eval_seed),
                              Hr_max=args.Hr_max)
@@ -282,11 +282,11 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     return {"n_train": args.n_train, "n_train_steps": args.n_train_steps, "train_seconds": args.train_seconds,
             "maxiter": args.maxiter, "n_eval": args.n_eval, "seconds": args.seconds, "eval_seed": args.eval_seed,
             "Hr_max": args.Hr_max, "angle_weight": args.angle_weight,
-            "angle_margin": args.angle_margin if args.angle_weight else None}
+            "angle_margin": args.angle_margin if args.angle_weight else None, "nested_c": args.nested_c}
 
 
 # Settings added after the first runs, with the value those runs had.
-_EARLIER = {"angle_weight": 0.0, "angle_margin": None, "n_train_steps": 0}
+_EARLIER = {"angle_weight": 0.0, "angle_margin": None, "n_train_steps": 0, "nested_c": None}
 
 
 def same_settings(record: dict[str, Any], mine: dict[str, Any]) -> bool:
@@ -298,7 +298,8 @@ def table_name(args: argparse.Namespace) -> str:
     """File name of the table of the runs made with these settings."""
     penalty = f"_angle{args.angle_weight:g}at{args.angle_margin:g}" if args.angle_weight else ""
     steps = f"_steps{args.n_train_steps}" if args.n_train_steps else ""
-    return f"policy_ceiling_{args.n_train}{steps}{penalty}.md"
+    inner = f"_c{args.nested_c:g}" if args.nested_c else ""
+    return f"policy_ceiling_{args.n_train}{steps}{penalty}{inner}.md"
 
 
 def summarise(records: list[dict[str, Any]], figure7: dict[tuple[int, str], list[float]]) -> str:
@@ -356,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="weight of the near-fall penalty max(0, |angle| - margin)^2 in the search (0: none)")
     ap.add_argument("--angle-margin", type=nonnegative_float, default=0.6,
                     help="angle (rad) where the penalty starts (0.6)")
+    ap.add_argument("--nested-c", type=positive_float, default=None,
+                    help="inner bound c of the nested policy's start (default u_max / 2)")
     ap.add_argument("--figure7", default="results/figure7",
                     help="a figure7.py output folder (or its records.jsonl) whose learned ratios are shown beside "
                          "the ceiling (results/figure7)")
