@@ -54,7 +54,9 @@ def fit_model(kind: str, X: np.ndarray, Y: np.ndarray) -> GPModel:
         return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=M, optimize_inducing=name == "optimised")
     if name == "upright":
         return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[np.argsort(np.abs(X[:, [1, 3]]).max(1))[:M]])
-    return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[-M:])  # recent
+    if name == "recent":
+        return GPModel.fit(X, Y, restarts=1, rng=rng, inducing=X[-M:])
+    raise ValueError(f"unknown model {kind!r}: see model_kind")
 
 
 def main(argv: list[str] | None = None) -> None:
