@@ -123,8 +123,13 @@ def require(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any], nam
 def nest(name: str, obj: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and metadata of a saved member ``obj`` of another object, its arrays keyed ``name.array``.
 
-    ``obj`` has ``_saved() -> (kind, arrays, meta)``; the member's metadata carries its ``class``.
+    ``obj`` has ``_saved() -> (kind, arrays, meta)`` (a ``TypeError`` naming the controllers that save
+    otherwise); the member's metadata carries its ``class``.
     """
+    if not hasattr(obj, "_saved"):
+        raise TypeError(f"cannot save a {type(obj).__name__}: the controllers that save are LQTracker, "
+                        "LearnedTracker and ReferenceGovernor (an NMPCTracker holds a compiled solver: build it "
+                        "again with design_nmpc_tracker)")
     kind, arrays, meta = obj._saved()
     return {f"{name}.{key}": value for key, value in arrays.items()}, {"class": kind, **meta}
 
@@ -181,11 +186,3 @@ def load(path: str | Path, **options: Any) -> Any:
     except TypeError:
         raise TypeError(f"{path} holds a {meta['class']}, whose load takes no {sorted(options)}") from None
     return cls.load(resolve(path), **options)
-
-
-def check_saveable(obj: Any) -> None:
-    """``TypeError`` unless ``obj`` has a saved form (``_saved``), naming the controllers that have one."""
-    if not hasattr(obj, "_saved"):
-        raise TypeError(f"cannot save a {type(obj).__name__}: the controllers that save are LQTracker, "
-                        "LearnedTracker and ReferenceGovernor (an NMPCTracker holds a compiled solver: build it "
-                        "again with design_nmpc_tracker)")

@@ -403,7 +403,6 @@ class OutputFeedback:
         The controller must save (an :class:`~gptrack_ctrl.lq.LQTracker` or a
         :class:`~gptrack_ctrl.regulator.LearnedTracker`); see :meth:`UnscentedObserver.save` for its step.
         """
-        _io.check_saveable(self.controller)
         c_arrays, c_meta = _io.nest("controller", self.controller)
         o_arrays, o_meta = _io.nest("observer", self.observer)
         meta = {"controller": c_meta, "observer": o_meta,

@@ -205,7 +205,6 @@ class ReferenceGovernor:
         return _io.save(path, *self._saved())
 
     def _saved(self) -> tuple[str, dict[str, np.ndarray], dict[str, Any]]:
-        _io.check_saveable(self.controller)
         c_arrays, c_meta = _io.nest("controller", self.controller)
         arrays = {"A_tr": self.A_tr, "B_tr": self.B_tr, "K": self.K, "bound_indices": self.bound_indices,
                   "bound_values": self.bound_values, **c_arrays}
