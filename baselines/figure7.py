@@ -393,10 +393,17 @@ def check_learner(ap: argparse.ArgumentParser, problem: str, policies: list, opt
     misspelt or rejected ``--learner-options`` entry is a usage error before any work starts."""
     plant, reference, forced_Hr = paper_problem(problem)
     for policy in policies:
-        try:
-            SelfTuningRegulator(plant, reference, forced_Hr or Hr, policy=policy, progress=False, **options)
-        except (TypeError, ValueError) as exc:
-            ap.error(f"--learner-options rejected by SelfTuningRegulator: {exc}")
+        check_learner_on(ap, plant, reference, forced_Hr or Hr, options, policy)
+
+
+def check_learner_on(ap: argparse.ArgumentParser, plant: Any, reference: Any, Hr: int, options: dict,
+                     policy: str | None = None, where: str = "") -> None:
+    """Build ``SelfTuningRegulator(plant, reference, Hr, policy=policy, **options)`` once; a rejected option is a
+    usage error (``where`` says on what, e.g. " on the heavy pole plant")."""
+    try:
+        SelfTuningRegulator(plant, reference, Hr, policy=policy, progress=False, **options)
+    except (TypeError, ValueError) as exc:
+        ap.error(f"--learner-options rejected by SelfTuningRegulator{where}: {exc}")
 
 
 def main(argv: list[str] | None = None) -> int:

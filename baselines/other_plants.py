@@ -36,6 +36,7 @@ from figure7 import (
     _key,
     _table,
     append_record,
+    check_learner_on,
     learner_options,
     load_records,
     one_thread_workers,
@@ -66,17 +67,6 @@ def problem(params: dict[str, float]) -> tuple[CartPole, LinearReference]:
     """The cart-pole ``CartPole(**params)`` and the paper's reference law for it (stationary std ``l``)."""
     plant = CartPole(**params)
     return plant, LinearReference.first_order(0.98, plant.l, cart_position_map(plant.n))
-
-
-def check_plants_learner(ap: argparse.ArgumentParser, plants: list[str], options: dict, Hr: int) -> None:
-    """Build the learner on each plant once, so that a misspelt or rejected ``--learner-options`` entry is a usage
-    error before any work starts."""
-    for name in plants:
-        cartpole, reference = problem(PLANTS[name])
-        try:
-            SelfTuningRegulator(cartpole, reference, Hr, progress=False, **options)
-        except (TypeError, ValueError) as exc:
-            ap.error(f"--learner-options rejected by SelfTuningRegulator on the {name} plant: {exc}")
 
 
 def lq_task(plant: str, Hr: int, n_eval: int, seconds: float, eval_seed: int, Hr_max: int) -> dict:
@@ -190,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("results/other_plants"))
     args = ap.parse_args(argv)
     options = learner_options(ap, args.learner_options, ("progress", "search_workers"))
-    check_plants_learner(ap, args.plants, options, min(args.Hr))
+    for name in args.plants:  # a misspelt or rejected option is a usage error before any work starts
+        check_learner_on(ap, *problem(PLANTS[name]), min(args.Hr), options, where=f" on the {name} plant")
     args.out.mkdir(parents=True, exist_ok=True)
     jsonl = args.out / "records.jsonl"
     tasks = build_tasks(args, options)
